@@ -1,0 +1,8 @@
+encoder: []
+context: one_hot
+context_dim: 4
+context_hidden: []
+head: concat
+head_hidden: [32]
+activation: tanh
+head_penalty: 0.0

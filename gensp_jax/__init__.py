@@ -1,0 +1,28 @@
+"""gensp_jax: generalist vs specialist policies on task families, measured in JAX.
+
+Public API (shapes in each docstring):
+- tasks: `scalar_linear`, `joint2` -> `FamilySpec(env, train, heldout)`; `TaskFamily`,
+  `LinearGaussianEnv`, `LinearParams`, `FAMILIES`.
+- policies: `PolicyNet`, `PolicyConfig`, `head_penalty`.
+- training: `make_diffrollout`, `DiffRolloutConfig`, `TrainState`, `Trainer`;
+  `make_population`, `vmap_trainer`, `make_chunk`, `PopulationState`.
+- oracles: `lqr` (Riccati, exact linear-policy returns, DARE, series gain), `linear_baselines`,
+  `oracle_returns`.
+- evaluation: `task_returns`, `per_task_estimates`, `summarize`, `decomposition`.
+"""
+
+from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
+from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
+from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
+from gensp_jax.population import PopulationState, make_chunk, make_population, vmap_trainer
+from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
+from gensp_jax.train.base import Trainer, TrainState
+from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
+
+__all__ = [
+    "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2",
+    "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
+    "make_population", "vmap_trainer", "Trainer", "TrainState", "DiffRolloutConfig",
+    "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",
+    "per_task_estimates", "summarize", "task_returns",
+]

@@ -1,0 +1,108 @@
+"""Evaluation: per-task returns with standard errors, summaries, regret and its decomposition.
+
+Episodes use common random numbers: episode e of task i gets the same initial state and noise
+for every policy evaluated with the same key. For linear-Gaussian families this gives a
+control-variate estimator: J_i(pi) = J_i* (exact, Riccati) + mean_e[G_pi - G_opt], whose standard
+error is that of the paired difference: orders of magnitude below the plain Monte Carlo one.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gensp_jax.oracles import lqr
+from gensp_jax.tasks.base import Env, TaskFamily
+from gensp_jax.train.rollout import episode_return
+
+# policy_fn(params, obs, task_id, descriptor, t) -> action
+PolicyFn = Callable
+
+
+def task_returns(env: Env, policy_fn: PolicyFn, params, family: TaskFamily, key: jax.Array,
+                 n_episodes: int, per_task_params: bool) -> jax.Array:
+    """Returns `[N, n_episodes]`; task i's episodes use keys split from fold_in(key, i).
+
+    per_task_params: params lead with `[N]` (specialists, per-task gains) instead of being
+    shared by all tasks (generalist).
+    """
+    n = family.n_tasks
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i), n_episodes))(jnp.arange(n))
+
+    def one_task(p, task, tid, desc, task_keys):
+        act = lambda obs, tid_, desc_, t: policy_fn(p, obs, tid_, desc_, t)
+        run = lambda k: episode_return(env, act, task, tid, desc, k)
+        return jax.vmap(run)(task_keys)
+
+    in_p = 0 if per_task_params else None
+    return jax.vmap(one_task, in_axes=(in_p, 0, 0, 0, 0))(
+        params, family.params, family.task_ids, family.descriptor, keys)
+
+
+def net_policy_fn(net) -> PolicyFn:
+    """PolicyFn of a flax `PolicyNet` (ignores t)."""
+    return lambda params, obs, tid, desc, t: net.apply(params, obs, tid, desc)
+
+
+def riccati_policy_fn(params, obs, tid, desc, t):
+    """PolicyFn of the time-varying Riccati gains: params are `K [H, m, n]` of one task."""
+    del tid, desc
+    return -params[t] @ obs
+
+
+def riccati_gains(env: Env, family: TaskFamily) -> jax.Array:
+    """`[N, H, m, n]` optimal gains of each task."""
+    solve = functools.partial(lqr.riccati, gamma=env.discount, horizon=env.horizon)
+    return jax.vmap(lambda task: solve(task).K)(family.params)
+
+
+def per_task_estimates(G: np.ndarray, G_ref: np.ndarray | None = None,
+                       J_ref: np.ndarray | None = None):
+    """(J `[N]`, stderr `[N]`) from returns `G [N, E]`; with a paired reference (its returns on
+    the same episodes `G_ref [N, E]` and exact values `J_ref [N]`), the control-variate estimate."""
+    G = np.asarray(G, np.float64)
+    e = G.shape[1]
+    if G_ref is None:
+        return G.mean(1), G.std(1, ddof=1) / np.sqrt(e)
+    D = G - np.asarray(G_ref, np.float64)
+    return np.asarray(J_ref, np.float64) + D.mean(1), D.std(1, ddof=1) / np.sqrt(e)
+
+
+def summarize(J: np.ndarray, stderr: np.ndarray, weights: np.ndarray, oracle_J: np.ndarray,
+              task_labels=None) -> dict:
+    """Population summary: per-task J, rho-weighted mean, worst task, 10% quantile (over tasks),
+    regret J*_spec - J(pi) absolute and relative to |J*_spec|, and the worst per-task regret."""
+    J, w, oracle_J = (np.asarray(x, np.float64) for x in (J, weights, oracle_J))
+    mean = float(w @ J)
+    oracle_mean = float(w @ oracle_J)
+    regret = oracle_mean - mean
+    task_regret = oracle_J - J
+    labels = list(range(len(J))) if task_labels is None else list(task_labels)
+    worst_regret_task = int(np.argmax(task_regret))
+    return {
+        "per_task": [{"task": int(labels[i]), "J": float(J[i]), "J_stderr": float(stderr[i]),
+                      "regret": float(task_regret[i])} for i in range(len(J))],
+        "mean": mean,
+        "mean_stderr": float(np.sqrt(np.sum((w * stderr) ** 2))),
+        "worst": float(np.min(J)),
+        "worst_task": int(labels[int(np.argmin(J))]),
+        "q10": float(np.quantile(J, 0.1)),
+        "regret": regret,
+        "regret_rel": regret / abs(oracle_mean),
+        "worst_task_regret": float(task_regret[worst_regret_task]),
+        "worst_task_regret_rel": float(task_regret[worst_regret_task] / abs(oracle_J[worst_regret_task])),
+        "worst_regret_task": int(labels[worst_regret_task]),
+    }
+
+
+def decomposition(weights, oracle_J, J_spec, J_gen) -> dict:
+    """Problem 1: R(gen) = [J*_spec - sum rho J_i(spec)] + [sum rho (J_i(spec) - J_i(gen))]."""
+    w = np.asarray(weights, np.float64)
+    return {
+        "optimization_error_specialists": float(w @ (np.asarray(oracle_J) - np.asarray(J_spec))),
+        "generalist_vs_specialists": float(w @ (np.asarray(J_spec) - np.asarray(J_gen))),
+    }

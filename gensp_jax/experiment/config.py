@@ -1,0 +1,264 @@
+"""The experiment config schema: one validation pass from the composed (Hydra) dict to frozen,
+typed objects, before anything is built or compiled.
+
+Every error is a `ConfigError` whose message is one line naming the field and what is allowed.
+The validated `ExperimentConfig` is never mutated; derived numbers live in `Budget`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from typing import Any, Mapping
+
+from gensp_jax.policies.networks import ACTIVATIONS, CONTEXTS, HEADS, PolicyConfig
+from gensp_jax.tasks import FAMILIES
+from gensp_jax.train.diffrollout import SAMPLINGS, SCHEDULES, DiffRolloutConfig
+
+TRAINERS = {"diffrollout": DiffRolloutConfig}
+BUDGET_MODES = ("matched_per_task", "matched_total")
+SPLITS = ("train", "heldout")
+
+
+class ConfigError(ValueError):
+    """Bad input, reported as `field: what is wrong; what is allowed`."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """The stated, matched data budget per update.
+
+    mode: matched_per_task (each specialist gets as many episodes of its task as the
+    generalist sees of that task) or matched_total (the generalist's episodes per update are
+    split across the N tasks; each specialist gets 1/N of them). Either way both populations
+    run the same number of env steps per update.
+    """
+
+    mode: str
+    generalist_episodes: int
+    specialist_episodes: int
+    n_tasks: int
+
+    def as_dict(self, updates: int, horizon: int) -> dict:
+        per_update = self.generalist_episodes + self.n_tasks * self.specialist_episodes
+        return {
+            "mode": self.mode,
+            "generalist_episodes_per_update": self.generalist_episodes,
+            "specialist_episodes_per_update": self.specialist_episodes,
+            "generalist_episodes_per_task_per_update": self.generalist_episodes / self.n_tasks,
+            "updates": updates,
+            "env_steps_generalist": updates * self.generalist_episodes * horizon,
+            "env_steps_specialists": updates * self.n_tasks * self.specialist_episodes * horizon,
+            "env_steps_total": updates * per_update * horizon,
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    chunk_updates: int = 20
+    checkpoint_every_chunks: int = 5
+    keep_checkpoints: int = 2
+    progress: bool = True
+    plots: bool = True
+    compilation_cache: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    episodes: int = 4096
+    seed: int = 1234
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    name: str
+    seed: int
+    run_dir: str
+    family: str
+    family_kwargs: Mapping[str, Any]
+    policy: PolicyConfig
+    trainer_name: str
+    trainer: DiffRolloutConfig
+    budget: Budget
+    run: RunConfig
+    eval: EvalConfig
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _positive_int(field: str, v) -> int:
+    if not _is_int(v) or v <= 0:
+        raise ConfigError(field, f"must be a positive integer, got {v!r}")
+    return v
+
+
+def _choice(field: str, v, allowed) -> str:
+    if v not in allowed:
+        raise ConfigError(field, f"unknown {v!r}; allowed: {', '.join(allowed)}")
+    return v
+
+
+def _check_type(field: str, value, default):
+    """`value` must have the kind of `default` (a number for a float, a list for a tuple...);
+    a `None` default accepts anything. Returns the value with lists turned into tuples."""
+    if default is None:
+        return tuple(value) if isinstance(value, list) else value
+    if isinstance(default, bool):
+        ok, kind = isinstance(value, bool), "true or false"
+    elif isinstance(default, int):
+        ok, kind = _is_int(value), "an integer"
+    elif isinstance(default, float):
+        ok, kind = isinstance(value, (int, float)) and not isinstance(value, bool), "a number"
+    elif isinstance(default, str):
+        ok, kind = isinstance(value, str), "a string"
+    elif isinstance(default, tuple):
+        ok, kind = isinstance(value, (list, tuple)), "a list"
+    else:
+        ok, kind = True, ""
+    if not ok:
+        raise ConfigError(field, f"must be {kind}, got {value!r}")
+    if isinstance(default, float):
+        return float(value)
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
+    """Build `cls` from `values`, rejecting unknown keys and values of the wrong kind."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, v in values.items():
+        if key in skip:
+            continue
+        if key not in fields:
+            raise ConfigError(f"{group}.{key}", f"unknown key; allowed: {', '.join(fields)}")
+        kwargs[key] = _check_type(f"{group}.{key}", v, fields[key].default)
+    return cls(**kwargs)
+
+
+def _family(values: Mapping) -> tuple[str, dict]:
+    values = dict(values)
+    name = _choice("family.name", values.pop("name", None), tuple(FAMILIES))
+    params = inspect.signature(FAMILIES[name]).parameters
+    for key, v in values.items():
+        if key not in params:
+            raise ConfigError(f"family.{key}", f"unknown key for {name}; allowed: {', '.join(params)}")
+        values[key] = _check_type(f"family.{key}", v, params[key].default)
+        if isinstance(values[key], tuple):
+            values[key] = list(values[key])
+    for key in ("n_tasks", "horizon"):
+        if key in values:
+            _positive_int(f"family.{key}", values[key])
+    gamma = values.get("gamma")
+    if gamma is not None and not (0.0 < float(gamma) <= 1.0):
+        raise ConfigError("family.gamma", f"must be in (0, 1], got {gamma!r}")
+    return name, values
+
+
+def _policy(values: Mapping) -> PolicyConfig:
+    policy = _dataclass_from(PolicyConfig, "policy", values)
+    _choice("policy.context", policy.context, CONTEXTS)
+    _choice("policy.head", policy.head, HEADS)
+    _choice("policy.activation", policy.activation, tuple(ACTIVATIONS))
+    for key in ("encoder", "head_hidden", "context_hidden"):
+        for width in getattr(policy, key):
+            _positive_int(f"policy.{key}", width)
+    _positive_int("policy.context_dim", policy.context_dim)
+    if policy.head_penalty < 0:
+        raise ConfigError("policy.head_penalty", f"must be >= 0, got {policy.head_penalty!r}")
+    return policy
+
+
+def _trainer(values: Mapping) -> tuple[str, DiffRolloutConfig]:
+    name = _choice("trainer.name", values.get("name"), tuple(TRAINERS))
+    trainer = _dataclass_from(TRAINERS[name], "trainer", values)
+    _positive_int("trainer.updates", trainer.updates)
+    _choice("trainer.lr_schedule", trainer.lr_schedule, SCHEDULES)
+    _choice("trainer.task_sampling", trainer.task_sampling, SAMPLINGS)
+    if not trainer.lr > 0:
+        raise ConfigError("trainer.lr", f"must be > 0, got {trainer.lr!r}")
+    if not trainer.max_grad_norm > 0:
+        raise ConfigError("trainer.max_grad_norm", f"must be > 0, got {trainer.max_grad_norm!r}")
+    return name, trainer
+
+
+def _budget(values: Mapping, n_tasks: int) -> Budget:
+    mode = _choice("budget.mode", values.get("mode"), BUDGET_MODES)
+    allowed = ("mode", "episodes_per_task", "episodes_per_update")
+    for key in values:
+        if key not in allowed:
+            raise ConfigError(f"budget.{key}", f"unknown key; allowed: {', '.join(allowed)}")
+    if mode == "matched_per_task":
+        e = _positive_int("budget.episodes_per_task", values.get("episodes_per_task"))
+        return Budget(mode, n_tasks * e, e, n_tasks)
+    total = _positive_int("budget.episodes_per_update", values.get("episodes_per_update"))
+    if total % n_tasks:
+        raise ConfigError("budget.episodes_per_update",
+                          f"{total} does not divide among n_tasks={n_tasks}; use a multiple of {n_tasks}")
+    return Budget(mode, total, total // n_tasks, n_tasks)
+
+
+def family_n_tasks(name: str, kwargs: Mapping) -> int:
+    """N of a family config without building it (explicit value lists win over n_tasks)."""
+    for key in ("a_values",):
+        if kwargs.get(key) is not None:
+            return len(kwargs[key])
+    default = inspect.signature(FAMILIES[name]).parameters["n_tasks"].default
+    return int(kwargs.get("n_tasks", default))
+
+
+def validate(cfg: Mapping) -> ExperimentConfig:
+    """The composed config (a plain dict, interpolations resolved) -> `ExperimentConfig`."""
+    for group in ("family", "policy", "trainer", "budget"):
+        if not isinstance(cfg.get(group), Mapping):
+            raise ConfigError(group, "missing config group")
+    family, family_kwargs = _family(cfg["family"])
+    n_tasks = family_n_tasks(family, family_kwargs)
+    _positive_int("family.n_tasks", n_tasks)
+    trainer_name, trainer = _trainer(cfg["trainer"])
+    run = _dataclass_from(RunConfig, "run", cfg.get("run", {}), skip=())
+    _positive_int("run.chunk_updates", run.chunk_updates)
+    _positive_int("run.checkpoint_every_chunks", run.checkpoint_every_chunks)
+    _positive_int("run.keep_checkpoints", run.keep_checkpoints)
+    if trainer.updates % run.chunk_updates:
+        raise ConfigError("run.chunk_updates", f"{run.chunk_updates} must divide trainer.updates="
+                          f"{trainer.updates} (every chunk runs the same compiled program)")
+    evaluation = _dataclass_from(EvalConfig, "eval", cfg.get("eval", {}), skip=())
+    _positive_int("eval.episodes", evaluation.episodes)
+    seed = cfg.get("seed", 0)
+    if not _is_int(seed):
+        raise ConfigError("seed", f"must be an integer, got {seed!r}")
+    run_dir = cfg.get("run_dir")
+    if not isinstance(run_dir, str) or not run_dir:
+        raise ConfigError("run_dir", f"must be a directory path, got {run_dir!r}")
+    return ExperimentConfig(
+        name=str(cfg.get("name", "experiment")), seed=seed, run_dir=run_dir, family=family,
+        family_kwargs=family_kwargs, policy=_policy(cfg["policy"]), trainer_name=trainer_name,
+        trainer=trainer, budget=_budget(cfg["budget"], n_tasks), run=run, eval=evaluation,
+    )
+
+
+# Keys whose change does not change the numbers a resumed run produces.
+RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra")
+
+
+def training_identity(cfg: Mapping) -> dict:
+    """The part of a config that must match for a checkpoint to be resumed or restored."""
+    return {k: v for k, v in cfg.items() if k not in RESUMABLE_KEYS}
+
+
+def config_diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested dicts."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out += config_diff(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}")
+    return out

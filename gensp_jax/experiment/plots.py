@@ -1,0 +1,61 @@
+"""PNG plots of a run: learning curves against the oracle, per-task returns side by side."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def learning_curves(path: str, report: dict, metrics: list[dict]) -> None:
+    """Batch mean return per chunk of both populations, with the oracle's mean as a line."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    steps = [m["step"] for m in metrics]
+    for pop in ("generalist", "specialists"):
+        ax.plot(steps, [m[pop]["mean_return"] for m in metrics], label=pop)
+    ax.axhline(report["oracle_mean"], color="k", ls="--", lw=1, label=f"oracle ({report['oracle']})")
+    ax.set_xlabel("update")
+    ax.set_ylabel("mean discounted return (training batch)")
+    lo = min(min(m[p]["mean_return"] for m in metrics) for p in ("generalist", "specialists")) if metrics else 0
+    ax.set_ylim(max(lo, report["oracle_mean"] - 3 * abs(report["oracle_mean"])), None)
+    ax.set_title(f"{report['family']}: learning curves")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def per_task_returns(path: str, report: dict) -> None:
+    """Grouped bars per task: generalist, specialists, oracle, with standard-error whiskers."""
+    plt = _plt()
+    n = report["n_tasks"]
+    x = np.arange(n)
+    fig, ax = plt.subplots(figsize=(max(6, 0.8 * n + 2), 4), dpi=100)
+    width = 0.27
+    for k, pop in enumerate(("generalist", "specialists")):
+        p = report["populations"][pop]["per_task"]
+        ax.bar(x + (k - 1) * width, [t["J"] for t in p], width, yerr=[t["J_stderr"] for t in p], label=pop)
+    ax.bar(x + width, report["oracle_J"], width, label=f"oracle ({report['oracle']})", color="0.5")
+    ax.set_xticks(x, [str(t["task"]) for t in report["tasks"]])
+    ax.set_xlabel("task")
+    ax.set_ylabel("J_i (discounted return)")
+    ax.set_title(f"{report['family']} ({report['split']}): per-task returns")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_all(run_dir: str, report: dict, metrics: list[dict]) -> None:
+    learning_curves(os.path.join(run_dir, "learning_curves.png"), report, metrics)
+    per_task_returns(os.path.join(run_dir, f"per_task_{report['split']}.png"), report)

@@ -1,0 +1,46 @@
+"""Human-readable tables of a report (the CLI prints these)."""
+
+from __future__ import annotations
+
+
+def format_table(report: dict) -> str:
+    """Per task: descriptor, generalist J, specialists J, oracle J*; then mean / worst / q10 /
+    regret rows, the problem-1 decomposition and the classical baselines."""
+    gen = report["populations"]["generalist"]
+    spec = report["populations"]["specialists"]
+    oracle = "J* (LQR)" if report["oracle"] == "lqr" else "J* (best spec.)"
+    names = [k for k in report["tasks"][0] if k not in ("task", "nearest_train_task")]
+    head = ["task"] + names + ["generalist", "+-", "specialists", "+-", oracle]
+    rows = []
+    for i, t in enumerate(report["tasks"]):
+        g, s = gen["per_task"][i], spec["per_task"][i]
+        rows.append([str(t["task"])] + [f"{t[n]:.4g}" for n in names]
+                    + [f"{g['J']:.5f}", f"{g['J_stderr']:.1e}", f"{s['J']:.5f}", f"{s['J_stderr']:.1e}",
+                       f"{report['oracle_J'][i]:.5f}"])
+    pad = [""] * len(names)
+    for label, key, fmt in (("mean", "mean", "{:.5f}"), ("worst", "worst", "{:.5f}"),
+                            ("q10", "q10", "{:.5f}"), ("regret", "regret", "{:.5f}"),
+                            ("regret %", "regret_rel", "{:.3%}"),
+                            ("worst-task regret %", "worst_task_regret_rel", "{:.3%}")):
+        oracle_cell = f"{report['oracle_mean']:.5f}" if key == "mean" else (
+            f"{min(report['oracle_J']):.5f}" if key == "worst" else "")
+        rows.append([label] + pad + [fmt.format(gen[key]), "", fmt.format(spec[key]), "", oracle_cell])
+    widths = [max(len(r[c]) for r in rows + [head]) for c in range(len(head))]
+    line = lambda r: "  ".join(x.rjust(w) for x, w in zip(r, widths))
+    out = [f"{report['family']} ({report['split']} split, N={report['n_tasks']}): {report['estimator']}",
+           line(head), line(["-" * w for w in widths])]
+    out += [line(r) for r in rows[: len(report["tasks"])]]
+    out += [line(["-" * w for w in widths])] + [line(r) for r in rows[len(report["tasks"]):]]
+    d = report["decomposition"]
+    out.append(f"decomposition of the generalist's regret: optimization error of specialists "
+               f"{d['optimization_error_specialists']:.5f} + generalist vs trained specialists "
+               f"{d['generalist_vs_specialists']:.5f}")
+    for name, b in report.get("baselines", {}).items():
+        out.append(f"baseline {name:<20} mean {b['mean']:.5f}  worst {b['worst']:.5f}  "
+                   f"regret {b['regret_rel']:.3%}")
+    if "timing" in report and "total_s" in report["timing"]:
+        t = report["timing"]
+        out.append(f"timing: compile {t['compile_s']:.2f} s, train {t['train_s']:.2f} s, total "
+                   f"{t['total_s']:.2f} s, {t['env_steps']:.3g} env steps "
+                   f"({t['env_steps_per_s']:.3g}/s), {t['n_train_compiles']} train compile(s)")
+    return "\n".join(out)

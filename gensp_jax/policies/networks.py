@@ -1,0 +1,136 @@
+"""The one policy class: shared encoder f_phi(obs) + context encoder + control head g_omega.
+
+Section 4/5 of the lesson: pi(a | s, c) = g_omega(f_phi(s), z_c). A generalist is one
+parameter set of `PolicyNet` with a context; specialists are the same module with context
+"none" and one task, parameters stacked on a leading `[N]` axis (see `population.py`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+CONTEXTS = ("none", "task_id", "one_hot", "descriptor")
+HEADS = ("concat", "multihead", "film")
+ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "gelu": nn.gelu, "silu": nn.silu}
+
+
+class MLP(nn.Module):
+    """Dense layers `hidden` with `activation` between them; `out` (if set) is a last linear layer."""
+
+    hidden: Sequence[int]
+    activation: str = "tanh"
+    out: int | None = None
+
+    @nn.compact
+    def __call__(self, x):
+        act = ACTIVATIONS[self.activation]
+        for width in self.hidden:
+            x = act(nn.Dense(width)(x))
+        if self.out is not None:
+            x = nn.Dense(self.out)(x)
+        return x
+
+
+class ContextEncoder(nn.Module):
+    """z_c from the task's id and descriptor. `none` gives a `[0]` vector.
+
+    task_id: learned embedding `[n_tasks, dim]` (the lab's nn.Embedding); one_hot: the raw
+    indicator `[n_tasks]`; descriptor: an MLP of the normalized descriptor to `[dim]`.
+    """
+
+    kind: str
+    n_tasks: int
+    dim: int
+    hidden: Sequence[int] = ()
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, task_id, descriptor):
+        if self.kind == "none":
+            return jnp.zeros(task_id.shape + (0,), jnp.float32)
+        if self.kind == "task_id":
+            return nn.Embed(self.n_tasks, self.dim, name="embed")(task_id)
+        if self.kind == "one_hot":
+            return jax.nn.one_hot(task_id, self.n_tasks)
+        if self.kind == "descriptor":
+            return MLP(tuple(self.hidden), self.activation, out=self.dim, name="mlp")(descriptor)
+        raise ValueError(f"policy.context: unknown {self.kind!r}; allowed: {', '.join(CONTEXTS)}")
+
+
+class PolicyNet(nn.Module):
+    """Deterministic policy `(obs [..., obs_dim], task_id [...] int, descriptor [..., C]) ->
+    action [..., act_dim]`.
+
+    Heads: `concat` feeds [f(s), z_c] to an MLP (the lab's generalist); `multihead` puts one
+    linear head w_i per task on the shared features (penalized by Omega(w_i) = ||w_i||^2, see
+    `head_penalty`), z_c concatenated to the features when a context is set; `film` modulates
+    the features with a scale and shift predicted from z_c, then an MLP.
+    """
+
+    act_dim: int
+    n_tasks: int = 1
+    encoder: Sequence[int] = ()
+    context: str = "none"
+    context_dim: int = 4
+    context_hidden: Sequence[int] = ()
+    head: str = "concat"
+    head_hidden: Sequence[int] = (32,)
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, obs, task_id, descriptor):
+        feats = MLP(tuple(self.encoder), self.activation, name="encoder")(obs)
+        z = ContextEncoder(self.context, self.n_tasks, self.context_dim, tuple(self.context_hidden),
+                           self.activation, name="context")(task_id, descriptor)
+        if self.head == "concat":
+            return MLP(tuple(self.head_hidden), self.activation, out=self.act_dim,
+                       name="head")(jnp.concatenate([feats, z], axis=-1))
+        if self.head == "film":
+            if z.shape[-1]:
+                width = feats.shape[-1]
+                film = nn.Dense(2 * width, kernel_init=nn.initializers.zeros, name="film")(z)
+                scale, shift = jnp.split(film, 2, axis=-1)
+                feats = feats * (1.0 + scale) + shift
+            return MLP(tuple(self.head_hidden), self.activation, out=self.act_dim, name="head")(feats)
+        if self.head == "multihead":
+            h = MLP(tuple(self.head_hidden), self.activation,
+                    name="trunk")(jnp.concatenate([feats, z], axis=-1))
+            w = self.param("heads_w", nn.initializers.lecun_normal(batch_axis=(0,)),
+                           (self.n_tasks, h.shape[-1], self.act_dim))
+            b = self.param("heads_b", nn.initializers.zeros, (self.n_tasks, self.act_dim))
+            return jnp.einsum("...f,...fa->...a", h, w[task_id]) + b[task_id]
+        raise ValueError(f"policy.head: unknown {self.head!r}; allowed: {', '.join(HEADS)}")
+
+
+def head_penalty(params) -> jax.Array:
+    """Omega = sum_i ||w_i||^2 over the multihead's per-task heads (0 for other heads)."""
+    p = params.get("params", params)
+    return jnp.sum(p["heads_w"] ** 2) if "heads_w" in p else jnp.zeros(())
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicyConfig:
+    """Validated `policy` config group (see `configs/policy/*.yaml`)."""
+
+    encoder: tuple[int, ...] = ()
+    context: str = "task_id"
+    context_dim: int = 4
+    context_hidden: tuple[int, ...] = ()
+    head: str = "concat"
+    head_hidden: tuple[int, ...] = (32,)
+    activation: str = "tanh"
+    head_penalty: float = 0.0
+
+    def build(self, act_dim: int, n_tasks: int, specialist: bool = False) -> PolicyNet:
+        """The generalist's net, or (specialist=True) the same net with context none, one task."""
+        return PolicyNet(
+            act_dim=act_dim, n_tasks=1 if specialist else n_tasks, encoder=self.encoder,
+            context="none" if specialist else self.context, context_dim=self.context_dim,
+            context_hidden=self.context_hidden, head=self.head, head_hidden=self.head_hidden,
+            activation=self.activation,
+        )

@@ -1,0 +1,62 @@
+"""Generalist and specialists as two layouts of the same trainer, run in one program.
+
+generalist: one parameter set; each lane draws task i ~ rho and sees context c_i.
+specialists: parameters with a leading `[N]` axis; lane i uses params[i] and task i only:
+`jax.vmap` of the very same `Trainer` over one-task families.
+"""
+
+from __future__ import annotations
+
+import jax
+from flax import struct
+
+from gensp_jax.tasks.base import TaskFamily
+from gensp_jax.train.base import Trainer, TrainState
+
+POPULATIONS = ("generalist", "specialists")
+
+
+@struct.dataclass
+class PopulationState:
+    """generalist: a `TrainState`; specialists: a `TrainState` whose leaves lead with `[N]`."""
+
+    generalist: TrainState
+    specialists: TrainState
+
+
+def vmap_trainer(trainer: Trainer) -> Trainer:
+    """The specialists' trainer: `trainer` vmapped over keys `[N, 2]` and `family.singletons()`."""
+    return Trainer(init=jax.vmap(trainer.init), update=jax.vmap(trainer.update))
+
+
+def make_population(generalist: Trainer, specialist: Trainer) -> Trainer:
+    """One `Trainer` over a `PopulationState`: both populations advance one update per call.
+
+    `init(key, family)` splits the key into the generalist's and N specialists' keys;
+    `update(state, family)` returns metrics `{"generalist": {...}, "specialists": {... [N]}}`.
+    """
+    specialists = vmap_trainer(specialist)
+
+    def init(key, family: TaskFamily) -> PopulationState:
+        key_gen, key_spec = jax.random.split(key)
+        keys_spec = jax.random.split(key_spec, family.n_tasks)
+        return PopulationState(generalist=generalist.init(key_gen, family),
+                               specialists=specialists.init(keys_spec, family.singletons()))
+
+    def update(state: PopulationState, family: TaskFamily):
+        gen, gen_metrics = generalist.update(state.generalist, family)
+        spec, spec_metrics = specialists.update(state.specialists, family.singletons())
+        return (PopulationState(generalist=gen, specialists=spec),
+                {"generalist": gen_metrics, "specialists": spec_metrics})
+
+    return Trainer(init=init, update=update)
+
+
+def make_chunk(trainer: Trainer, length: int):
+    """`chunk(state, family) -> (state, metrics [length, ...])`: `length` updates in one scan.
+    Jit it once (donating the state) and call it repeatedly from the host loop."""
+
+    def chunk(state, family):
+        return jax.lax.scan(lambda s, _: trainer.update(s, family), state, None, length=length)
+
+    return chunk

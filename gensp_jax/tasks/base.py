@@ -1,0 +1,122 @@
+"""Env protocol and TaskFamily: static dynamics code plus per-task data.
+
+An env is a small hashable object whose methods are pure functions of ONE task's params and ONE
+episode's state; callers vmap over tasks and episodes. A `TaskFamily` is data: the per-task
+params with a leading `[N]` axis, the descriptor each task shows a descriptor-conditioned
+policy, and the task distribution rho.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+PyTree = Any
+
+
+class Env(Protocol):
+    """Pure single-task, single-episode dynamics. Static facts are plain (hashable) fields."""
+
+    obs_dim: int
+    act_dim: int
+    horizon: int
+    discount: float
+
+    def reset(self, key: jax.Array, task: PyTree) -> PyTree:
+        """Initial state of one episode of `task` (one slice of a family's params)."""
+
+    def step(self, key: jax.Array, task: PyTree, state: PyTree, action: jax.Array):
+        """`-> (next_state, reward [], done [] bool)`; `action` is `[act_dim]`."""
+
+    def observe(self, task: PyTree, state: PyTree) -> jax.Array:
+        """`-> obs [obs_dim]`."""
+
+
+@struct.dataclass
+class TaskFamily:
+    """N tasks of one env.
+
+    Attributes:
+      params: pytree whose leaves have leading axis `[N]`; `params[i]` is what `Env.step` reads.
+      descriptor: `[N, C]` normalized physical parameters (what a descriptor context sees).
+      weights: `[N]` the task distribution rho (sums to 1).
+      task_ids: `[N]` int32 index of each task in the family it was trained on (held-out tasks
+        carry the index of their nearest training task, for the specialists' fallback).
+      raw_descriptor: `[N, C]` the un-normalized physical parameters, for reports and plots.
+    """
+
+    params: PyTree
+    descriptor: jax.Array
+    weights: jax.Array
+    task_ids: jax.Array
+    raw_descriptor: jax.Array
+    descriptor_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
+
+    @property
+    def n_tasks(self) -> int:
+        return int(self.descriptor.shape[0])
+
+    def __getitem__(self, i) -> PyTree:
+        """Params of task i (no leading axis)."""
+        return jax.tree.map(lambda p: p[i], self.params)
+
+    def take(self, idx) -> "TaskFamily":
+        """Sub-family of the tasks `idx` (`[M]` ints); weights are renormalized."""
+        idx = jnp.asarray(idx)
+        w = self.weights[idx]
+        return self.replace(
+            params=jax.tree.map(lambda p: p[idx], self.params),
+            descriptor=self.descriptor[idx],
+            weights=w / jnp.sum(w),
+            task_ids=self.task_ids[idx],
+            raw_descriptor=self.raw_descriptor[idx],
+        )
+
+    def singletons(self) -> "TaskFamily":
+        """`[N]`-stacked one-task families (leaves `[N, 1, ...]`): what vmapped specialists see."""
+        expand = lambda x: x[:, None]
+        return self.replace(
+            params=jax.tree.map(expand, self.params),
+            descriptor=expand(self.descriptor),
+            weights=jnp.ones((self.n_tasks, 1), self.weights.dtype),
+            task_ids=jnp.zeros((self.n_tasks, 1), jnp.int32),
+            raw_descriptor=expand(self.raw_descriptor),
+        )
+
+
+def normalize_descriptor(raw, reference) -> np.ndarray:
+    """Standardize `raw [M, C]` with the mean/std of the training tasks' `reference [N, C]`.
+
+    A constant column (or N = 1) keeps scale 1 so the descriptor stays finite. Host-side numpy:
+    families are built once, before anything is compiled.
+    """
+    raw, reference = np.asarray(raw, np.float64), np.asarray(reference, np.float64)
+    loc = reference.mean(axis=0)
+    scale = reference.std(axis=0)
+    scale = np.where(scale > 1e-8, scale, 1.0)
+    return ((raw - loc) / scale).astype(np.float32)
+
+
+def nearest_task(raw, reference) -> np.ndarray:
+    """`[M]` index of the training task (rows of `reference [N, C]`) nearest to each row of `raw`."""
+    z_ref = normalize_descriptor(reference, reference)
+    z = normalize_descriptor(raw, reference)
+    d = np.sum((z[:, None, :] - z_ref[None, :, :]) ** 2, axis=-1)
+    return np.argmin(d, axis=1).astype(np.int32)
+
+
+def make_family(params: PyTree, raw, reference, task_ids, names) -> TaskFamily:
+    """Assemble a uniform-weight family from per-task params and raw descriptors `[N, C]`."""
+    n = np.shape(raw)[0]
+    return TaskFamily(
+        params=params,
+        descriptor=normalize_descriptor(raw, reference),
+        weights=np.full((n,), 1.0 / n, np.float32),
+        task_ids=np.asarray(task_ids, np.int32),
+        raw_descriptor=np.asarray(raw, np.float32),
+        descriptor_names=tuple(names),
+    )

@@ -1,0 +1,83 @@
+"""Training by differentiable rollouts: loss = -mean discounted return, backpropagated through
+the dynamics (`lax.scan` over time), optax Adam behind a global-norm clip.
+
+`make_diffrollout` returns a `Trainer` for ONE parameter set and a task distribution; the
+specialists are `jax.vmap` of the same functions over one-task families (`population.py`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+from gensp_jax.policies.networks import head_penalty
+from gensp_jax.tasks.base import Env, TaskFamily
+from gensp_jax.train.base import Trainer, TrainState, init_policy_params
+from gensp_jax.train.rollout import family_returns, lane_tasks
+
+SCHEDULES = ("constant", "cosine")
+SAMPLINGS = ("stratified", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class DiffRolloutConfig:
+    """Validated `trainer` group for `name: diffrollout`. `updates` and the episode counts set
+    shapes and loop lengths (static); the rest are plain numbers."""
+
+    updates: int = 1000
+    lr: float = 1e-2
+    lr_schedule: str = "cosine"
+    lr_final_fraction: float = 0.01
+    max_grad_norm: float = 1.0
+    task_sampling: str = "stratified"
+    max_consecutive_nonfinite: int = 10
+
+
+def make_optimizer(cfg: DiffRolloutConfig) -> optax.GradientTransformation:
+    """Global-norm clip then Adam; updates with non-finite gradients are skipped and counted."""
+    if cfg.lr_schedule == "cosine":
+        lr = optax.cosine_decay_schedule(cfg.lr, cfg.updates, alpha=cfg.lr_final_fraction)
+    else:
+        lr = cfg.lr
+    inner = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
+    return optax.apply_if_finite(inner, cfg.max_consecutive_nonfinite)
+
+
+def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes: int,
+                     penalty_weight: float = 0.0) -> Trainer:
+    """Trainer whose update rolls out `episodes` lanes of the family and takes one Adam step.
+
+    Metrics per update: loss, mean_return (batch mean of the discounted return), grad_norm,
+    nonfinite (1.0 if this update was skipped for non-finite gradients).
+    """
+    optimizer = make_optimizer(cfg)
+
+    def loss_fn(params, family: TaskFamily, key):
+        key_tasks, key_lanes = jax.random.split(key)
+        tasks = lane_tasks(key_tasks, family, episodes, cfg.task_sampling)
+        act = lambda obs, tid, desc, t: net.apply(params, obs, tid, desc)
+        returns = family_returns(env, act, family, tasks, jax.random.split(key_lanes, episodes))
+        mean_return = jnp.mean(returns)
+        return -mean_return + penalty_weight * head_penalty(params), mean_return
+
+    def init(key, family: TaskFamily) -> TrainState:
+        key_params, key_train = jax.random.split(key)
+        params = init_policy_params(net, key_params, env, family)
+        return TrainState(params=params, opt_state=optimizer.init(params), key=key_train,
+                          step=jnp.zeros((), jnp.int32))
+
+    def update(state: TrainState, family: TaskFamily):
+        key, key_loss = jax.random.split(state.key)
+        (loss, mean_return), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, family, key_loss)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {"loss": loss, "mean_return": mean_return, "grad_norm": optax.global_norm(grads),
+                   "nonfinite": 1.0 - opt_state.last_finite.astype(jnp.float32)}
+        return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
+
+    return Trainer(init=init, update=update)

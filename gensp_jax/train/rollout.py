@@ -1,0 +1,55 @@
+"""Episode rollouts as pure functions: `lax.scan` over time, vmapped over lanes.
+
+Every lane owns a key; the same lane keys give the same initial states and noise whatever the
+policy (common random numbers), which `evaluate.py` uses for paired comparisons.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+from gensp_jax.tasks.base import Env, TaskFamily
+
+# act(obs [obs_dim], task_id [], descriptor [C], t []) -> action [act_dim]; learned policies
+# ignore t, the time-varying Riccati oracle reads its gain K_t.
+ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key) -> jax.Array:
+    """Discounted return `[]` of one episode; differentiable in whatever `act` closes over."""
+    key_reset, key_steps = jax.random.split(key)
+    state = env.reset(key_reset, task)
+
+    def step(carry, inputs):
+        key_t, t = inputs
+        state, disc, alive = carry
+        action = act(env.observe(task, state), task_id, descriptor, t)
+        state, reward, done = env.step(key_t, task, state, action)
+        ret = disc * reward * alive
+        return (state, disc * env.discount, alive * (1.0 - done)), ret
+
+    init = (state, jnp.ones(()), jnp.ones(()))
+    xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
+    _, rewards = jax.lax.scan(step, init, xs)
+    return jnp.sum(rewards)
+
+
+def lane_tasks(key, family: TaskFamily, n_lanes: int, sampling: str) -> jax.Array:
+    """`[n_lanes]` task index per lane: `stratified` gives each task n_lanes * rho_i lanes in a
+    fixed order (uniform rho: n_lanes / N each), `random` draws i ~ rho independently."""
+    n = family.n_tasks
+    if sampling == "stratified":
+        counts = jnp.round(family.weights * n_lanes).astype(jnp.int32)
+        edges = jnp.cumsum(counts)
+        return jnp.minimum(jnp.searchsorted(edges, jnp.arange(n_lanes), side="right"), n - 1)
+    return jax.random.choice(key, n, (n_lanes,), p=family.weights)
+
+
+def family_returns(env: Env, act: ActFn, family: TaskFamily, tasks: jax.Array, keys) -> jax.Array:
+    """`[L]` returns of lanes playing `tasks [L]` (indices into `family`) with `keys [L]`."""
+    lane_params = jax.tree.map(lambda p: p[tasks], family.params)
+    run = jax.vmap(lambda task, tid, desc, k: episode_return(env, act, task, tid, desc, k))
+    return run(lane_params, family.task_ids[tasks], family.descriptor[tasks], keys)
