@@ -76,7 +76,7 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
             state.params, family, key_loss)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": loss, "mean_return": mean_return, "grad_norm": optax.global_norm(grads),
+        metrics = {"loss": loss, "mean_return": mean_return, "grad_norm": optax.tree.norm(grads),
                    "nonfinite": 1.0 - opt_state.last_finite.astype(jnp.float32)}
         return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
 

@@ -1,0 +1,227 @@
+"""The experiment layer end to end: configs, CLI, run directory, resume, bad input, compiles.
+
+Runs use tiny sizes (horizon 5-8, a few updates, few eval episodes): what is checked is
+structure and exactness (resume equals uninterrupted to the bit, one compile), not learning.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from gensp_jax.experiment import cli
+from gensp_jax.experiment.config import ConfigError, validate
+from gensp_jax.experiment.run import count_compiles, evaluate_run, train
+
+TINY = ["family.horizon=6", "trainer.updates=4", "run.chunk_updates=2", "run.checkpoint_every_chunks=1",
+        "eval.episodes=16", "run.progress=false", "run.plots=false", "budget.episodes_per_task=4"]
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory):
+    return str(tmp_path_factory.mktemp("xla_cache"))
+
+
+def compose(overrides, run_dir, cache_dir):
+    cfg = cli.compose(list(overrides) + [f"run_dir={run_dir}", f"run.compilation_cache={cache_dir}"])
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.to_container(cfg, resolve=True)
+    return validate(config), config
+
+
+def run_inprocess(overrides, run_dir, cache_dir):
+    exp_cfg, config = compose(overrides, run_dir, cache_dir)
+    return train(exp_cfg, config, log=lambda *a: None)
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory, cache_dir):
+    run_dir = str(tmp_path_factory.mktemp("runs") / "lab")
+    report = run_inprocess(TINY + ["run.plots=true"], run_dir, cache_dir)
+    return run_dir, report
+
+
+def snapshot(run_dir):
+    out = {}
+    for root, _, files in os.walk(run_dir):
+        for f in files:
+            p = os.path.join(root, f)
+            with open(p, "rb") as fh:
+                out[p] = fh.read()
+    return out
+
+
+def test_run_directory_and_report_schema(finished_run):
+    run_dir, report = finished_run
+    for name in ("config.json", "metrics.jsonl", "report.json", "learning_curves.png", "per_task_train.png"):
+        assert os.path.exists(os.path.join(run_dir, name)), name
+    with open(os.path.join(run_dir, "report.json")) as f:
+        saved = json.load(f)
+    assert saved["family"] == "scalar_linear" and saved["n_tasks"] == 5 and saved["oracle"] == "lqr"
+    assert len(saved["oracle_J"]) == 5
+    for pop in ("generalist", "specialists"):
+        p = saved["populations"][pop]
+        assert [t["task"] for t in p["per_task"]] == list(range(5))
+        assert set(p) >= {"per_task", "mean", "worst", "q10", "regret", "regret_rel"}
+        assert p["worst"] <= p["q10"] <= p["mean"] + 1e-12
+        # regret = J*_spec - J(pi) by definition, and J* is optimal over all policies.
+        assert p["regret"] == pytest.approx(saved["oracle_mean"] - p["mean"])
+    d = saved["decomposition"]
+    # Problem 1: the two terms add up to the generalist's regret exactly.
+    assert d["optimization_error_specialists"] + d["generalist_vs_specialists"] == pytest.approx(
+        saved["populations"]["generalist"]["regret"], abs=1e-9)
+    assert set(saved["timing"]) >= {"compile_s", "train_s", "total_s", "env_steps"}
+    # env steps: updates x (N e + N e) episodes x horizon.
+    assert saved["timing"]["env_steps"] == 4 * (5 * 4 + 5 * 4) * 6
+    rows = [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+    assert [r["step"] for r in rows] == [2, 4]
+    assert os.listdir(os.path.join(run_dir, "checkpoints"))
+
+
+def test_one_compile_per_run(finished_run):
+    assert finished_run[1]["timing"]["n_train_compiles"] == 1
+
+
+def test_compile_counter_sees_recompiles():
+    f = jax.jit(lambda x: x * 2)
+    x3, x4 = jnp.ones(3), jnp.ones(4)
+    with count_compiles() as n:
+        f(x3)
+        f(x3)
+        f(x4)
+    assert n[0] == 2
+
+
+def test_eval_cli_heldout(finished_run, capsys):
+    run_dir, _ = finished_run
+    cli.eval_main([run_dir, "--split", "heldout", "--episodes", "8"])
+    assert "heldout split" in capsys.readouterr().out
+    with open(os.path.join(run_dir, "report_heldout.json")) as f:
+        rep = json.load(f)
+    assert rep["split"] == "heldout" and rep["n_tasks"] == 6 and rep["eval_episodes_per_task"] == 8
+    a = [t["a"] for t in rep["tasks"]]
+    assert min(a) < 0.8 and max(a) > 1.1  # extrapolation on both sides
+    assert [t["nearest_train_task"] for t in rep["tasks"]][-1] == 4
+
+
+def test_eval_restores_same_numbers(finished_run):
+    run_dir, report = finished_run
+    again = evaluate_run(run_dir, "train")
+    for pop in ("generalist", "specialists"):
+        assert again["populations"][pop]["mean"] == pytest.approx(report["populations"][pop]["mean"], abs=1e-6)
+
+
+@pytest.mark.parametrize("overrides", [
+    ["experiment=seed_lab"], ["experiment=joint_lqr"],
+    ["policy=one_hot"], ["policy=descriptor_mlp"], ["policy=multihead"], ["policy=film"],
+    ["budget.mode=matched_total", "budget.episodes_per_update=10", "trainer.task_sampling=random",
+     "trainer.lr_schedule=constant"],
+])
+def test_every_config_runs(overrides, tmp_path, cache_dir):
+    report = run_inprocess(overrides + TINY, str(tmp_path / "run"), cache_dir)
+    for pop in ("generalist", "specialists"):
+        assert jnp.isfinite(report["populations"][pop]["mean"])
+    assert report["timing"]["n_train_compiles"] == 1
+
+
+def test_config_groups_cover_all_files():
+    groups = cli.config_groups()
+    assert set(groups) == {"family", "policy", "trainer", "experiment"}
+    assert {"seed_lab", "joint_lqr"} <= set(groups["experiment"])
+
+
+BAD = [
+    (["family=foo"], "family: unknown 'foo'; allowed: joint2, scalar_linear"),
+    (["policy=nope"], "policy: unknown 'nope'"),
+    (["trainer=nope"], "trainer: unknown 'nope'"),
+    (["family.n_tasks=0"], "family.n_tasks: must be a positive integer"),
+    (["family.horizon=0"], "family.horizon: must be a positive integer"),
+    (["budget.mode=matched_total", "budget.episodes_per_update=7"], "budget.episodes_per_update: 7 does not divide"),
+    (["trainer.name=sgd"], "trainer.name: unknown 'sgd'; allowed: diffrollout"),
+    (["policy.context=text"], "policy.context: unknown 'text'"),
+    (["trainer.lr=fast"], "trainer.lr: must be a number"),
+    (["family.mass=1"], "family.mass: unknown key"),
+    (["family.n_tasks=3"], "run_dir:"),  # the finished run was N=5: a mismatched run is refused
+]
+
+
+@pytest.mark.parametrize("overrides,message", BAD)
+def test_bad_input_one_line_no_damage(overrides, message, finished_run, capsys, monkeypatch):
+    run_dir, _ = finished_run
+    before = snapshot(run_dir)
+    monkeypatch.setattr(sys, "argv", ["gensp-train"] + TINY + overrides + [f"run_dir={run_dir}"])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.train_main()
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert snapshot(run_dir) == before
+
+
+def test_bad_input_subprocess_has_no_traceback(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", "from gensp_jax.experiment.cli import train_main; train_main()",
+                           "family.n_tasks=-1", f"run_dir={tmp_path}/x"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr and proc.stderr.strip().count("\n") == 0
+    assert not os.path.exists(tmp_path / "x" / "config.json")
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        cli.eval_main([str(tmp_path)])
+    assert exit_info.value.code == 2
+    assert "run_dir:" in capsys.readouterr().err
+
+
+def test_validate_rejects_without_building():
+    with pytest.raises(ConfigError, match="run.chunk_updates"):
+        validate({"family": {"name": "scalar_linear"}, "policy": {}, "trainer": {"name": "diffrollout", "updates": 10},
+                  "budget": {"mode": "matched_per_task", "episodes_per_task": 2}, "run": {"chunk_updates": 3},
+                  "run_dir": "x"})
+
+
+def _train_cmd(run_dir, cache_dir, updates):
+    return [sys.executable, "-c", "from gensp_jax.experiment.cli import train_main; train_main()",
+            "family.horizon=8", f"trainer.updates={updates}", "run.chunk_updates=10",
+            "run.checkpoint_every_chunks=1000", "eval.episodes=64", "run.progress=false", "run.plots=false",
+            "budget.episodes_per_task=8", f"run.compilation_cache={cache_dir}", f"run_dir={run_dir}"]
+
+
+def test_sigterm_checkpoints_and_resume_equals_uninterrupted(tmp_path, cache_dir):
+    updates = 3000
+    stopped, straight = tmp_path / "stopped", tmp_path / "straight"
+    proc = subprocess.Popen(_train_cmd(stopped, cache_dir, updates), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    metrics = stopped / "metrics.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 128 + signal.SIGTERM, out
+    assert "checkpointed update" in out
+    steps = [int(s) for s in os.listdir(stopped / "checkpoints")]
+    assert steps and max(steps) < updates and not (stopped / "report.json").exists()
+
+    resumed = subprocess.run(_train_cmd(stopped, cache_dir, updates), capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming {stopped} from update {max(steps)}" in resumed.stdout
+    full = subprocess.run(_train_cmd(straight, cache_dir, updates), capture_output=True, text=True, timeout=300)
+    assert full.returncode == 0, full.stderr
+    a = json.loads((stopped / "report.json").read_text())
+    b = json.loads((straight / "report.json").read_text())
+    for pop in ("generalist", "specialists"):
+        assert a["populations"][pop]["per_task"] == b["populations"][pop]["per_task"]
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(10, updates + 1, 10))
