@@ -43,9 +43,9 @@ def task_returns(env: Env, policy_fn: PolicyFn, params, family: TaskFamily, key:
         params, family.params, family.task_ids, family.descriptor, keys)
 
 
-def net_policy_fn(net) -> PolicyFn:
-    """PolicyFn of a flax `PolicyNet` (ignores t)."""
-    return lambda params, obs, tid, desc, t: net.apply(params, obs, tid, desc)
+def trainer_policy_fn(act) -> PolicyFn:
+    """PolicyFn of a `Trainer.act` (params are a policy `TrainState`; ignores t)."""
+    return lambda state, obs, tid, desc, t: act(state, obs, tid, desc)
 
 
 def riccati_policy_fn(params, obs, tid, desc, t):
@@ -106,3 +106,17 @@ def decomposition(weights, oracle_J, J_spec, J_gen) -> dict:
         "optimization_error_specialists": float(w @ (np.asarray(oracle_J) - np.asarray(J_spec))),
         "generalist_vs_specialists": float(w @ (np.asarray(J_spec) - np.asarray(J_gen))),
     }
+
+
+def oracle_expert(spec, family: TaskFamily):
+    """(policy_fn, per-task params, name) of the exact expert of a family, for demonstrations:
+    the Riccati-optimal policy of linear families, the env's `optimal_action` (bandits)."""
+    from gensp_jax.oracles import is_linear
+
+    if is_linear(spec):
+        return riccati_policy_fn, riccati_gains(spec.env, family), "riccati"
+    if hasattr(spec.env, "optimal_action"):
+        best = jax.vmap(spec.env.optimal_action)(family.params)
+        return (lambda a, obs, tid, desc, t: a), best, "optimal_action"
+    raise ValueError(f"trainer.demos_per_task: {spec.name} has no exact expert; give a dataset "
+                     "(trainer.dataset) recorded from a trained specialist")

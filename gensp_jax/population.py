@@ -25,8 +25,9 @@ class PopulationState:
 
 
 def vmap_trainer(trainer: Trainer) -> Trainer:
-    """The specialists' trainer: `trainer` vmapped over keys `[N, 2]` and `family.singletons()`."""
-    return Trainer(init=jax.vmap(trainer.init), update=jax.vmap(trainer.update))
+    """The specialists' trainer: `trainer` vmapped over keys `[N, 2]` and `family.singletons()`
+    (`act` stays the single-specialist policy: evaluation vmaps it itself)."""
+    return Trainer(init=jax.vmap(trainer.init), update=jax.vmap(trainer.update), act=trainer.act)
 
 
 def make_population(generalist: Trainer, specialist: Trainer) -> Trainer:
@@ -49,7 +50,10 @@ def make_population(generalist: Trainer, specialist: Trainer) -> Trainer:
         return (PopulationState(generalist=gen, specialists=spec),
                 {"generalist": gen_metrics, "specialists": spec_metrics})
 
-    return Trainer(init=init, update=update)
+    def act(state: PopulationState, obs, task_id, descriptor):
+        return generalist.act(state.generalist, obs, task_id, descriptor)
+
+    return Trainer(init=init, update=update, act=act)
 
 
 def make_chunk(trainer: Trainer, length: int):

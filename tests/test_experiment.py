@@ -21,8 +21,9 @@ from gensp_jax.experiment import cli
 from gensp_jax.experiment.config import ConfigError, validate
 from gensp_jax.experiment.run import count_compiles, evaluate_run, train
 
-TINY = ["family.horizon=6", "trainer.updates=4", "run.chunk_updates=2", "run.checkpoint_every_chunks=1",
+TINY_NO_HORIZON = ["trainer.updates=4", "run.chunk_updates=2", "run.checkpoint_every_chunks=1",
         "eval.episodes=16", "run.progress=false", "run.plots=false", "budget.episodes_per_task=4"]
+TINY = ["family.horizon=6"] + TINY_NO_HORIZON
 
 
 @pytest.fixture(scope="session")
@@ -125,9 +126,16 @@ def test_eval_restores_same_numbers(finished_run):
     ["policy=one_hot"], ["policy=descriptor_mlp"], ["policy=multihead"], ["policy=film"],
     ["budget.mode=matched_total", "budget.episodes_per_update=10", "trainer.task_sampling=random",
      "trainer.lr_schedule=constant"],
+    ["trainer=ppo", "trainer.minibatches=2"],
+    ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=state_dependent", "trainer.tanh=true",
+     "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead"],
+    ["trainer=bc", "trainer.demos_per_task=[1,2,3,4,5]"],
+    ["trainer=bc_rl", "trainer.minibatches=2", "trainer.demos_per_task=2", "trainer.bc_pretrain_updates=2"],
+    ["experiment=bandit", "trainer.minibatches=1"],
 ])
 def test_every_config_runs(overrides, tmp_path, cache_dir):
-    report = run_inprocess(overrides + TINY, str(tmp_path / "run"), cache_dir)
+    tiny = TINY_NO_HORIZON if "experiment=bandit" in overrides else TINY
+    report = run_inprocess(overrides + tiny, str(tmp_path / "run"), cache_dir)
     for pop in ("generalist", "specialists"):
         assert jnp.isfinite(report["populations"][pop]["mean"])
     assert report["timing"]["n_train_compiles"] == 1
@@ -140,13 +148,13 @@ def test_config_groups_cover_all_files():
 
 
 BAD = [
-    (["family=foo"], "family: unknown 'foo'; allowed: joint2, scalar_linear"),
+    (["family=foo"], "family: unknown 'foo'; allowed: bandit, joint2, scalar_linear"),
     (["policy=nope"], "policy: unknown 'nope'"),
     (["trainer=nope"], "trainer: unknown 'nope'"),
     (["family.n_tasks=0"], "family.n_tasks: must be a positive integer"),
     (["family.horizon=0"], "family.horizon: must be a positive integer"),
     (["budget.mode=matched_total", "budget.episodes_per_update=7"], "budget.episodes_per_update: 7 does not divide"),
-    (["trainer.name=sgd"], "trainer.name: unknown 'sgd'; allowed: diffrollout"),
+    (["trainer.name=sgd"], "trainer.name: unknown 'sgd'; allowed: diffrollout, ppo, bc, bc_rl"),
     (["policy.context=text"], "policy.context: unknown 'text'"),
     (["trainer.lr=fast"], "trainer.lr: must be a number"),
     (["family.mass=1"], "family.mass: unknown key"),
@@ -165,6 +173,15 @@ def test_bad_input_one_line_no_damage(overrides, message, finished_run, capsys, 
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err, err
     assert snapshot(run_dir) == before
+
+
+def test_discrete_family_needs_a_sampling_trainer(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["gensp-train", "family=bandit", "trainer=diffrollout", f"run_dir={tmp_path}/b"])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.train_main()
+    assert exit_info.value.code == 2
+    assert "trainer.name: diffrollout backpropagates through the dynamics" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "b" / "config.json")
 
 
 def test_bad_input_subprocess_has_no_traceback(tmp_path):

@@ -13,9 +13,11 @@ from typing import Any, Mapping
 
 from gensp_jax.policies.networks import ACTIVATIONS, CONTEXTS, HEADS, PolicyConfig
 from gensp_jax.tasks import FAMILIES
+from gensp_jax.train.bc import BCConfig, BCRLConfig
 from gensp_jax.train.diffrollout import SAMPLINGS, SCHEDULES, DiffRolloutConfig
+from gensp_jax.train.ppo import ADV_NORMS, LOG_STDS, PPOConfig
 
-TRAINERS = {"diffrollout": DiffRolloutConfig}
+TRAINERS = {"diffrollout": DiffRolloutConfig, "ppo": PPOConfig, "bc": BCConfig, "bc_rl": BCRLConfig}
 BUDGET_MODES = ("matched_per_task", "matched_total")
 SPLITS = ("train", "heldout")
 
@@ -82,7 +84,7 @@ class ExperimentConfig:
     family_kwargs: Mapping[str, Any]
     policy: PolicyConfig
     trainer_name: str
-    trainer: DiffRolloutConfig
+    trainer: DiffRolloutConfig | PPOConfig | BCConfig | BCRLConfig
     budget: Budget
     run: RunConfig
     eval: EvalConfig
@@ -137,7 +139,9 @@ def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
             continue
         if key not in fields:
             raise ConfigError(f"{group}.{key}", f"unknown key; allowed: {', '.join(fields)}")
-        kwargs[key] = _check_type(f"{group}.{key}", v, fields[key].default)
+        untyped = fields[key].type in ("object", "Any")  # e.g. an int or a per-task list
+        kwargs[key] = (tuple(v) if isinstance(v, list) else v) if untyped else _check_type(
+            f"{group}.{key}", v, fields[key].default)
     return cls(**kwargs)
 
 
@@ -174,16 +178,23 @@ def _policy(values: Mapping) -> PolicyConfig:
     return policy
 
 
-def _trainer(values: Mapping) -> tuple[str, DiffRolloutConfig]:
+def _trainer(values: Mapping):
     name = _choice("trainer.name", values.get("name"), tuple(TRAINERS))
     trainer = _dataclass_from(TRAINERS[name], "trainer", values)
-    _positive_int("trainer.updates", trainer.updates)
-    _choice("trainer.lr_schedule", trainer.lr_schedule, SCHEDULES)
-    _choice("trainer.task_sampling", trainer.task_sampling, SAMPLINGS)
-    if not trainer.lr > 0:
-        raise ConfigError("trainer.lr", f"must be > 0, got {trainer.lr!r}")
-    if not trainer.max_grad_norm > 0:
-        raise ConfigError("trainer.max_grad_norm", f"must be > 0, got {trainer.max_grad_norm!r}")
+    has = lambda key: hasattr(trainer, key)
+    for key in ("updates", "epochs", "minibatches"):
+        if has(key):
+            _positive_int(f"trainer.{key}", getattr(trainer, key))
+    choices = {"lr_schedule": SCHEDULES, "task_sampling": SAMPLINGS, "log_std": LOG_STDS,
+               "advantage_norm": ADV_NORMS}
+    for key, allowed in choices.items():
+        if has(key):
+            _choice(f"trainer.{key}", getattr(trainer, key), allowed)
+    for key in ("lr", "max_grad_norm"):
+        if not getattr(trainer, key) > 0:
+            raise ConfigError(f"trainer.{key}", f"must be > 0, got {getattr(trainer, key)!r}")
+    if has("batch_size") and (not _is_int(trainer.batch_size) or trainer.batch_size < 0):
+        raise ConfigError("trainer.batch_size", f"must be an integer >= 0, got {trainer.batch_size!r}")
     return name, trainer
 
 

@@ -21,13 +21,18 @@ def learning_curves(path: str, report: dict, metrics: list[dict]) -> None:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
     steps = [m["step"] for m in metrics]
-    for pop in ("generalist", "specialists"):
-        ax.plot(steps, [m[pop]["mean_return"] for m in metrics], label=pop)
-    ax.axhline(report["oracle_mean"], color="k", ls="--", lw=1, label=f"oracle ({report['oracle']})")
+    if report.get("trainer") == "bc":  # no returns while cloning: show the BC loss
+        for pop in ("generalist", "specialists"):
+            ax.plot(steps, [m[pop]["loss"] for m in metrics], label=pop)
+        ax.set_ylabel("BC loss: -log pi(a_demo | o, c)")
+    else:
+        for pop in ("generalist", "specialists"):
+            ax.plot(steps, [m[pop]["mean_return"] for m in metrics], label=pop)
+        ax.axhline(report["oracle_mean"], color="k", ls="--", lw=1, label=f"oracle ({report['oracle']})")
+        ax.set_ylabel("mean discounted return (training batch)")
+        lo = min(min(m[p]["mean_return"] for m in metrics) for p in ("generalist", "specialists")) if metrics else 0
+        ax.set_ylim(max(lo, report["oracle_mean"] - 3 * abs(report["oracle_mean"])), None)
     ax.set_xlabel("update")
-    ax.set_ylabel("mean discounted return (training batch)")
-    lo = min(min(m[p]["mean_return"] for m in metrics) for p in ("generalist", "specialists")) if metrics else 0
-    ax.set_ylim(max(lo, report["oracle_mean"] - 3 * abs(report["oracle_mean"])), None)
     ax.set_title(f"{report['family']}: learning curves")
     ax.legend()
     fig.tight_layout()

@@ -8,7 +8,7 @@ def format_table(report: dict) -> str:
     regret rows, the problem-1 decomposition and the classical baselines."""
     gen = report["populations"]["generalist"]
     spec = report["populations"]["specialists"]
-    oracle = "J* (LQR)" if report["oracle"] == "lqr" else "J* (best spec.)"
+    oracle = {"lqr": "J* (LQR)", "exact": "J* (exact)"}.get(report["oracle"], "J* (best spec.)")
     names = [k for k in report["tasks"][0] if k not in ("task", "nearest_train_task")]
     head = ["task"] + names + ["generalist", "+-", "specialists", "+-", oracle]
     rows = []

@@ -21,36 +21,82 @@ from gensp_jax.oracles import is_linear, linear_baselines, oracle_returns
 from gensp_jax.population import PopulationState, make_chunk, make_population
 from gensp_jax.tasks import FAMILIES, FamilySpec, TaskFamily
 from gensp_jax.train.diffrollout import make_diffrollout
-from gensp_jax.train.base import Trainer
+from gensp_jax.train.base import Trainer, policy_state
 
 COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    """Everything a config builds: the family, both nets and the population trainer."""
+    """Everything a config builds: the family (with demonstrations attached for BC), the
+    generalist's and one specialist's trainers, and the population trainer over both."""
 
     cfg: ExperimentConfig
     spec: FamilySpec
-    generalist_net: object
-    specialist_net: object
-    trainer: Trainer
+    train_family: TaskFamily
+    generalist: Trainer
+    specialist: Trainer   # one specialist; the population vmaps it
+    trainer: Trainer      # both populations, one update per call
+    demos_meta: dict | None = None
 
     def abstract_state(self):
-        return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(self.cfg.seed), self.spec.train)
+        return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(self.cfg.seed), self.train_family)
+
+
+def build_trainers(cfg: ExperimentConfig, spec: FamilySpec) -> tuple[Trainer, Trainer]:
+    """(generalist, one specialist) for the configured algorithm and budget."""
+    from gensp_jax.train import bc, ppo
+
+    env, n, b, name = spec.env, spec.train.n_tasks, cfg.budget, cfg.trainer_name
+    if name == "diffrollout":
+        if getattr(env, "n_actions", None):
+            raise ConfigError("trainer.name", f"diffrollout backpropagates through the dynamics; {spec.name} "
+                              "has discrete actions: use ppo, bc or bc_rl")
+        weight = cfg.policy.head_penalty
+        return (make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n), b.generalist_episodes, weight),
+                make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n, specialist=True),
+                                 b.specialist_episodes, weight))
+    make = {"ppo": ppo.make_ppo, "bc_rl": bc.make_bc_rl}.get(name)
+    try:
+        if make is not None:
+            return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes),
+                    make(cfg.trainer, env, cfg.policy, n, b.specialist_episodes, specialist=True))
+        return bc.make_bc(cfg.trainer, env, cfg.policy, n), bc.make_bc(cfg.trainer, env, cfg.policy, n, True)
+    except ValueError as e:  # shape constraints the schema cannot see (minibatches vs batch)
+        field, _, message = str(e).partition(": ")
+        raise ConfigError(field, message) from None
+
+
+def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
+    """The training family with the expert's demonstrations (BC, BC+RL), and their metadata."""
+    from gensp_jax.train import bc
+
+    t = cfg.trainer
+    try:
+        if t.dataset:
+            demos, meta = bc.load_demos(t.dataset, spec.train.n_tasks)
+        else:
+            counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks)
+            policy_fn, params, expert = ev.oracle_expert(spec, spec.train)
+            obs, actions = bc.record_expert(spec.env, policy_fn, params, spec.train, max(counts),
+                                            jax.random.PRNGKey(t.data_seed))
+            demos = bc.demos_from_episodes(obs, actions, counts)
+            meta = {"family": spec.name, "n_tasks": spec.train.n_tasks, "obs_dim": spec.env.obs_dim,
+                    "act_dim": spec.env.act_dim, "horizon": spec.env.horizon, "demos_per_task": counts,
+                    "expert": expert, "data_seed": t.data_seed}
+    except (ValueError, OSError) as e:
+        field, _, message = str(e).partition(": ")
+        raise ConfigError(field if message else "trainer.dataset", message or str(e)) from None
+    return spec.train.replace(data=demos), meta
 
 
 def build(cfg: ExperimentConfig) -> Experiment:
     spec = FAMILIES[cfg.family](**cfg.family_kwargs)
-    n, act_dim = spec.train.n_tasks, spec.env.act_dim
-    gen_net = cfg.policy.build(act_dim, n)
-    spec_net = cfg.policy.build(act_dim, n, specialist=True)
-    weight = cfg.policy.head_penalty
-    trainer = make_population(
-        make_diffrollout(cfg.trainer, spec.env, gen_net, cfg.budget.generalist_episodes, weight),
-        make_diffrollout(cfg.trainer, spec.env, spec_net, cfg.budget.specialist_episodes, weight),
-    )
-    return Experiment(cfg, spec, gen_net, spec_net, trainer)
+    gen, one = build_trainers(cfg, spec)
+    family, meta = spec.train, None
+    if cfg.trainer_name in ("bc", "bc_rl"):
+        family, meta = attach_demos(cfg, spec)
+    return Experiment(cfg, spec, family, gen, one, make_population(gen, one), meta)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -68,18 +114,21 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     env = exp.spec.env
-    spec_params = jax.tree.map(lambda p: p[family.task_ids], state.specialists.params)
+    spec_states = jax.tree.map(lambda p: p[family.task_ids], policy_state(state.specialists))
     spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
 
     linear = is_linear(exp.spec)
-    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(_eval_program(
-        exp.generalist_net, exp.specialist_net, exp.spec, family, state.generalist.params,
-        spec_params, spec_family, key, episodes, linear))
+    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(_eval_jit(
+        exp.generalist.act, exp.specialist.act, exp.spec.env, exp.spec.name, exp.spec.train, family,
+        policy_state(state.generalist), spec_states, spec_family, key, episodes, linear))
     labels = list(range(family.n_tasks))
     w = np.asarray(family.weights, np.float64)
     if linear:
         oracle_kind = "lqr"
         est = lambda G: ev.per_task_estimates(G, G_opt, J_opt)
+    elif hasattr(env, "optimal_return"):  # a closed-form optimum without a paired policy
+        oracle_kind, est = "exact", ev.per_task_estimates
+        J_opt = np.asarray(jax.vmap(env.optimal_return)(family.params), np.float64)
     else:  # no closed form: the trained specialists are the reference (issue 4's families)
         oracle_kind, est = "best_specialist", ev.per_task_estimates
         J_opt = est(G_spec)[0]
@@ -105,19 +154,13 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
     return report
 
 
-def _eval_program(gen_net, spec_net, spec: FamilySpec, family, gen_params, spec_params,
-                  spec_family, key, episodes: int, linear: bool):
-    """All evaluation rollouts (common random numbers) and exact oracle values in one program."""
-    return _eval_jit(gen_net, spec_net, spec.env, spec.name, spec.train, family, gen_params,
-                     spec_params, spec_family, key, episodes, linear)
-
-
 @functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 10, 11))
-def _eval_jit(gen_net, spec_net, env, name, train, family, gen_params, spec_params, spec_family,
+def _eval_jit(gen_act, spec_act, env, name, train, family, gen_state, spec_states, spec_family,
               key, episodes, linear):
-    G_gen = ev.task_returns(env, ev.net_policy_fn(gen_net), gen_params, family, key,
+    """All evaluation rollouts (common random numbers) and exact oracle values in one program."""
+    G_gen = ev.task_returns(env, ev.trainer_policy_fn(gen_act), gen_state, family, key,
                             episodes, per_task_params=False)
-    G_spec = ev.task_returns(env, ev.net_policy_fn(spec_net), spec_params, spec_family,
+    G_spec = ev.task_returns(env, ev.trainer_policy_fn(spec_act), spec_states, spec_family,
                              key, episodes, per_task_params=True)
     if not linear:
         return G_gen, G_spec, None, None, None
@@ -230,13 +273,17 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     """
     t_start = time.perf_counter()
     run_dir = cfg.run_dir
-    resuming = check_resumable(run_dir, config)  # before anything is built, written or compiled
     enable_compilation_cache(cfg.run.compilation_cache)
     from gensp_jax.experiment.checkpoint import Checkpointer
 
-    exp = build(cfg)
-    family = exp.spec.train
+    exp = build(cfg)  # config errors the schema cannot see surface here, before any file is written
+    resuming = check_resumable(run_dir, config)
+    family = exp.train_family
     os.makedirs(run_dir, exist_ok=True)
+    if exp.demos_meta is not None:
+        from gensp_jax.train.bc import save_demos
+
+        save_demos(os.path.join(run_dir, "demos.npz"), family.data, exp.demos_meta)
     ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
     if resuming and ckpt.latest_step() is not None:
@@ -258,7 +305,7 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
 
 
 def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log) -> dict:
-    cfg, family = exp.cfg, exp.spec.train
+    cfg, family = exp.cfg, exp.train_family
     n_chunks = cfg.trainer.updates // cfg.run.chunk_updates
     done_chunks = step // cfg.run.chunk_updates
     status = "finished"
@@ -289,6 +336,11 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log) -> 
     train_s = time.perf_counter() - t0
     ckpt.close()
     budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
+    if cfg.trainer_name == "bc":  # no env interaction: the data budget is the demonstrations
+        budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
+    if exp.demos_meta is not None:
+        budget["demos_per_task"] = exp.demos_meta["demos_per_task"]
+        budget["demo_records"] = int(np.sum(np.asarray(family.data.mask)))
     steps_per_update = budget["env_steps_total"] // cfg.trainer.updates
     steps_this_session = (step - done_chunks * cfg.run.chunk_updates) * steps_per_update
     # The chunk was compiled ahead of time (one compile); anything compiled inside the loop

@@ -141,5 +141,6 @@ def series_gain_coefficients(task_of, a0: float, order: int, gamma: float) -> ja
 
 def series_gain(coefs: jax.Array, a: jax.Array, a0: float) -> jax.Array:
     """Evaluate the series at `a` (any shape): the low-order descriptor-conditioned generalist."""
-    powers = (jnp.asarray(a)[..., None] - a0) ** jnp.arange(coefs.shape[0])
+    a = jnp.asarray(a)
+    powers = (a[..., None] - a0) ** jnp.arange(coefs.shape[0]).reshape((1,) * a.ndim + (-1,))
     return powers @ coefs

@@ -25,6 +25,7 @@ class MLP(nn.Module):
     hidden: Sequence[int]
     activation: str = "tanh"
     out: int | None = None
+    out_scale: float = 1.0
 
     @nn.compact
     def __call__(self, x):
@@ -32,7 +33,8 @@ class MLP(nn.Module):
         for width in self.hidden:
             x = act(nn.Dense(width)(x))
         if self.out is not None:
-            x = nn.Dense(self.out)(x)
+            init = nn.initializers.variance_scaling(self.out_scale, "fan_in", "truncated_normal")
+            x = nn.Dense(self.out, kernel_init=init)(x)
         return x
 
 
@@ -63,13 +65,15 @@ class ContextEncoder(nn.Module):
 
 
 class PolicyNet(nn.Module):
-    """Deterministic policy `(obs [..., obs_dim], task_id [...] int, descriptor [..., C]) ->
-    action [..., act_dim]`.
+    """`(obs [..., obs_dim], task_id [...] int, descriptor [..., C]) -> out [..., act_dim]`
+    (and, with `value_head`, also a value `[...]` from a second head on the same encoder).
 
-    Heads: `concat` feeds [f(s), z_c] to an MLP (the lab's generalist); `multihead` puts one
-    linear head w_i per task on the shared features (penalized by Omega(w_i) = ||w_i||^2, see
-    `head_penalty`), z_c concatenated to the features when a context is set; `film` modulates
-    the features with a scale and shift predicted from z_c, then an MLP.
+    `out` is the action of a deterministic policy, or a distribution's parameters (means,
+    log-stds, logits) for the stochastic ones in `distributions.py`. Heads: `concat` feeds
+    [f(s), z_c] to an MLP (the lab's generalist); `multihead` puts one linear head w_i per task
+    on the shared features (penalized by Omega(w_i) = ||w_i||^2, see `head_penalty`), z_c
+    concatenated to the features when a context is set; `film` modulates the features with a
+    scale and shift predicted from z_c, then an MLP.
     """
 
     act_dim: int
@@ -81,36 +85,52 @@ class PolicyNet(nn.Module):
     head: str = "concat"
     head_hidden: Sequence[int] = (32,)
     activation: str = "tanh"
+    value_head: bool = False
+    out_scale: float = 1.0   # variance scale of the last layer's init (PPO's actors start small)
 
     @nn.compact
     def __call__(self, obs, task_id, descriptor):
         feats = MLP(tuple(self.encoder), self.activation, name="encoder")(obs)
         z = ContextEncoder(self.context, self.n_tasks, self.context_dim, tuple(self.context_hidden),
                            self.activation, name="context")(task_id, descriptor)
+        out = self._head("", feats, z, task_id, self.act_dim)
+        if self.value_head:
+            return out, self._head("value_", feats, z, task_id, 1)[..., 0]
+        return out
+
+    def _scale(self, prefix):
+        return 1.0 if prefix else self.out_scale
+
+    def _head(self, prefix, feats, z, task_id, out_dim):
         if self.head == "concat":
-            return MLP(tuple(self.head_hidden), self.activation, out=self.act_dim,
-                       name="head")(jnp.concatenate([feats, z], axis=-1))
+            return MLP(tuple(self.head_hidden), self.activation, out=out_dim, out_scale=self._scale(prefix),
+                       name=f"{prefix}head")(jnp.concatenate([feats, z], axis=-1))
         if self.head == "film":
             if z.shape[-1]:
                 width = feats.shape[-1]
-                film = nn.Dense(2 * width, kernel_init=nn.initializers.zeros, name="film")(z)
+                film = nn.Dense(2 * width, kernel_init=nn.initializers.zeros, name=f"{prefix}film")(z)
                 scale, shift = jnp.split(film, 2, axis=-1)
                 feats = feats * (1.0 + scale) + shift
-            return MLP(tuple(self.head_hidden), self.activation, out=self.act_dim, name="head")(feats)
+            return MLP(tuple(self.head_hidden), self.activation, out=out_dim, out_scale=self._scale(prefix),
+                       name=f"{prefix}head")(feats)
         if self.head == "multihead":
             h = MLP(tuple(self.head_hidden), self.activation,
-                    name="trunk")(jnp.concatenate([feats, z], axis=-1))
-            w = self.param("heads_w", nn.initializers.lecun_normal(batch_axis=(0,)),
-                           (self.n_tasks, h.shape[-1], self.act_dim))
-            b = self.param("heads_b", nn.initializers.zeros, (self.n_tasks, self.act_dim))
-            return jnp.einsum("...f,...fa->...a", h, w[task_id]) + b[task_id]
+                    name=f"{prefix}trunk")(jnp.concatenate([feats, z], axis=-1))
+            w = self.param(f"{prefix}heads_w", nn.initializers.variance_scaling(
+                self._scale(prefix), "fan_in", "truncated_normal", batch_axis=(0,)),
+                (self.n_tasks, h.shape[-1], out_dim))
+            b = self.param(f"{prefix}heads_b", nn.initializers.zeros, (self.n_tasks, out_dim))
+            return jnp.einsum("...f,...fa->...a", h, jnp.asarray(w)[task_id]) + jnp.asarray(b)[task_id]
         raise ValueError(f"policy.head: unknown {self.head!r}; allowed: {', '.join(HEADS)}")
 
 
 def head_penalty(params) -> jax.Array:
-    """Omega = sum_i ||w_i||^2 over the multihead's per-task heads (0 for other heads)."""
-    p = params.get("params", params)
-    return jnp.sum(p["heads_w"] ** 2) if "heads_w" in p else jnp.zeros(())
+    """Omega = sum_i ||w_i||^2 over the multihead's per-task action heads (0 for other heads),
+    wherever they sit in `params` (a policy's params, or a dict holding them)."""
+    flat = jax.tree_util.tree_flatten_with_path(params)[0]
+    sq = [jnp.sum(leaf ** 2) for path, leaf in flat
+          if getattr(path[-1], "key", None) == "heads_w"]
+    return sum(sq, jnp.zeros(()))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,11 +146,12 @@ class PolicyConfig:
     activation: str = "tanh"
     head_penalty: float = 0.0
 
-    def build(self, act_dim: int, n_tasks: int, specialist: bool = False) -> PolicyNet:
+    def build(self, act_dim: int, n_tasks: int, specialist: bool = False,
+              value_head: bool = False, out_scale: float = 1.0) -> PolicyNet:
         """The generalist's net, or (specialist=True) the same net with context none, one task."""
         return PolicyNet(
             act_dim=act_dim, n_tasks=1 if specialist else n_tasks, encoder=self.encoder,
             context="none" if specialist else self.context, context_dim=self.context_dim,
             context_hidden=self.context_hidden, head=self.head, head_hidden=self.head_hidden,
-            activation=self.activation,
+            activation=self.activation, value_head=value_head, out_scale=out_scale,
         )

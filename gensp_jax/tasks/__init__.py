@@ -1,12 +1,14 @@
 """Task families. `FAMILIES` maps a config name to its builder (keyword arguments = config)."""
 
+from gensp_jax.tasks.bandit import BanditEnv, BanditParams, bandit
 from gensp_jax.tasks.base import Env, TaskFamily, nearest_task, normalize_descriptor
 from gensp_jax.tasks.joint import joint2
 from gensp_jax.tasks.linear import FamilySpec, LinearGaussianEnv, LinearParams, scalar_linear
 
-FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2}
+FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit}
 
 __all__ = [
     "Env", "TaskFamily", "FamilySpec", "LinearGaussianEnv", "LinearParams", "FAMILIES",
-    "scalar_linear", "joint2", "nearest_task", "normalize_descriptor",
+    "scalar_linear", "joint2", "bandit", "BanditEnv", "BanditParams", "nearest_task",
+    "normalize_descriptor",
 ]

@@ -47,6 +47,8 @@ class TaskFamily:
       task_ids: `[N]` int32 index of each task in the family it was trained on (held-out tasks
         carry the index of their nearest training task, for the specialists' fallback).
       raw_descriptor: `[N, C]` the un-normalized physical parameters, for reports and plots.
+      data: per-task data with leading `[N]` (behavior cloning's demonstrations, padded to a
+        common length with a validity mask), or None.
     """
 
     params: PyTree
@@ -55,6 +57,7 @@ class TaskFamily:
     task_ids: jax.Array
     raw_descriptor: jax.Array
     descriptor_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
+    data: PyTree = None
 
     @property
     def n_tasks(self) -> int:
@@ -74,6 +77,7 @@ class TaskFamily:
             weights=w / jnp.sum(w),
             task_ids=self.task_ids[idx],
             raw_descriptor=self.raw_descriptor[idx],
+            data=jax.tree.map(lambda d: d[idx], self.data),
         )
 
     def singletons(self) -> "TaskFamily":
@@ -85,6 +89,7 @@ class TaskFamily:
             weights=jnp.ones((self.n_tasks, 1), self.weights.dtype),
             task_ids=jnp.zeros((self.n_tasks, 1), jnp.int32),
             raw_descriptor=expand(self.raw_descriptor),
+            data=jax.tree.map(expand, self.data),
         )
 
 

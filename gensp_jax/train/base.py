@@ -7,6 +7,7 @@ from typing import Any, Callable, NamedTuple
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 
 from gensp_jax.tasks.base import Env, TaskFamily
@@ -17,23 +18,50 @@ class TrainState:
     """Everything an update reads and writes, so a checkpoint of it resumes exactly.
 
     params: the policy's (flax) params; opt_state: optax state; key: `[2]` uint32 PRNG key;
-    step: `[]` int32 updates done.
+    step: `[]` int32 updates done; aux: algorithm state beside the params that acting needs
+    (PPO's observation-normalizer statistics), or None.
     """
 
     params: Any
     opt_state: Any
     key: jax.Array
     step: jax.Array
+    aux: Any = None
 
 
 class Trainer(NamedTuple):
-    """`init(key, family) -> TrainState`; `update(state, family) -> (state, metrics dict)`."""
+    """`init(key, family) -> TrainState`; `update(state, family) -> (state, metrics dict)`;
+    `act(state, obs [obs_dim], task_id [], descriptor [C]) -> action`: the deterministic policy
+    that evaluation and deployment run (the mean action of a Gaussian, the argmax of logits).
+    `act` reads only `state.params` and `state.aux`."""
 
     init: Callable[[jax.Array, TaskFamily], TrainState]
     update: Callable[[TrainState, TaskFamily], tuple[TrainState, dict]]
+    act: Callable[..., jax.Array]
+
+
+def policy_state(state: TrainState) -> TrainState:
+    """What acting needs of a state (params, aux): drop the optimizer state before gathering."""
+    return state.replace(opt_state=None)
 
 
 def init_policy_params(net: nn.Module, key, env: Env, family: TaskFamily):
     """Initialize `net` on one dummy observation of the family's shapes."""
     obs = jnp.zeros((env.obs_dim,), jnp.float32)
     return net.init(key, obs, jnp.zeros((), jnp.int32), family.descriptor[0])
+
+
+def make_optimizer(lr: float, schedule: str, final_fraction: float, total_steps: int,
+                   max_grad_norm: float, max_consecutive_nonfinite: int) -> optax.GradientTransformation:
+    """Global-norm clip, then Adam (constant or cosine-decayed learning rate over `total_steps`
+    optimizer steps); steps with non-finite gradients are skipped and counted
+    (`optax.apply_if_finite`)."""
+    if schedule == "cosine":
+        lr = optax.cosine_decay_schedule(lr, total_steps, alpha=final_fraction)
+    inner = optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
+    return optax.apply_if_finite(inner, max_consecutive_nonfinite)
+
+
+def nonfinite_flag(opt_state) -> jax.Array:
+    """1.0 if the last optimizer step was skipped for non-finite gradients (`apply_if_finite`)."""
+    return 1.0 - opt_state.last_finite.astype(jnp.float32)

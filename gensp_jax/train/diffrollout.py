@@ -16,7 +16,7 @@ import optax
 
 from gensp_jax.policies.networks import head_penalty
 from gensp_jax.tasks.base import Env, TaskFamily
-from gensp_jax.train.base import Trainer, TrainState, init_policy_params
+from gensp_jax.train.base import Trainer, TrainState, init_policy_params, make_optimizer, nonfinite_flag
 from gensp_jax.train.rollout import family_returns, lane_tasks
 
 SCHEDULES = ("constant", "cosine")
@@ -35,16 +35,8 @@ class DiffRolloutConfig:
     max_grad_norm: float = 1.0
     task_sampling: str = "stratified"
     max_consecutive_nonfinite: int = 10
-
-
-def make_optimizer(cfg: DiffRolloutConfig) -> optax.GradientTransformation:
-    """Global-norm clip then Adam; updates with non-finite gradients are skipped and counted."""
-    if cfg.lr_schedule == "cosine":
-        lr = optax.cosine_decay_schedule(cfg.lr, cfg.updates, alpha=cfg.lr_final_fraction)
-    else:
-        lr = cfg.lr
-    inner = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr))
-    return optax.apply_if_finite(inner, cfg.max_consecutive_nonfinite)
+    remat: bool = False
+    unroll: int = 1
 
 
 def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes: int,
@@ -54,13 +46,15 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
     Metrics per update: loss, mean_return (batch mean of the discounted return), grad_norm,
     nonfinite (1.0 if this update was skipped for non-finite gradients).
     """
-    optimizer = make_optimizer(cfg)
+    optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction, cfg.updates,
+                               cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
 
     def loss_fn(params, family: TaskFamily, key):
         key_tasks, key_lanes = jax.random.split(key)
         tasks = lane_tasks(key_tasks, family, episodes, cfg.task_sampling)
         act = lambda obs, tid, desc, t: net.apply(params, obs, tid, desc)
-        returns = family_returns(env, act, family, tasks, jax.random.split(key_lanes, episodes))
+        returns = family_returns(env, act, family, tasks, jax.random.split(key_lanes, episodes),
+                                 cfg.remat, cfg.unroll)
         mean_return = jnp.mean(returns)
         return -mean_return + penalty_weight * head_penalty(params), mean_return
 
@@ -77,7 +71,10 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, "mean_return": mean_return, "grad_norm": optax.tree.norm(grads),
-                   "nonfinite": 1.0 - opt_state.last_finite.astype(jnp.float32)}
+                   "nonfinite": nonfinite_flag(opt_state)}
         return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
 
-    return Trainer(init=init, update=update)
+    def act(state: TrainState, obs, task_id, descriptor):
+        return net.apply(state.params, obs, task_id, descriptor)
+
+    return Trainer(init=init, update=update, act=act)

@@ -18,8 +18,15 @@ from gensp_jax.tasks.base import Env, TaskFamily
 ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
 
 
-def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key) -> jax.Array:
-    """Discounted return `[]` of one episode; differentiable in whatever `act` closes over."""
+def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key, remat: bool = False,
+                   unroll: int = 1) -> jax.Array:
+    """Discounted return `[]` of one episode; differentiable in whatever `act` closes over.
+
+    remat: recompute each step's activations in the backward pass instead of storing them
+    (`jax.checkpoint` of the step): less memory traffic for wide batches, more FLOPs.
+    unroll: time steps per loop iteration (`lax.scan(unroll=)`): fewer loop trips and kernel
+    launches on a GPU, longer compiles.
+    """
     key_reset, key_steps = jax.random.split(key)
     state = env.reset(key_reset, task)
 
@@ -32,24 +39,27 @@ def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key) -> jax.
         return (state, disc * env.discount, alive * (1.0 - done)), ret
 
     init = (state, jnp.ones(()), jnp.ones(()))
+    if remat:
+        step = jax.checkpoint(step)
     xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
-    _, rewards = jax.lax.scan(step, init, xs)
+    _, rewards = jax.lax.scan(step, init, xs, unroll=unroll)
     return jnp.sum(rewards)
 
 
 def lane_tasks(key, family: TaskFamily, n_lanes: int, sampling: str) -> jax.Array:
-    """`[n_lanes]` task index per lane: `stratified` gives each task n_lanes * rho_i lanes in a
-    fixed order (uniform rho: n_lanes / N each), `random` draws i ~ rho independently."""
+    """`[n_lanes]` task index per lane: `stratified` gives task i floor or ceil of n_lanes * rho_i
+    lanes in a fixed order (uniform rho, N dividing n_lanes: n_lanes / N each), `random` draws
+    i ~ rho independently."""
     n = family.n_tasks
     if sampling == "stratified":
-        counts = jnp.round(family.weights * n_lanes).astype(jnp.int32)
-        edges = jnp.cumsum(counts)
-        return jnp.minimum(jnp.searchsorted(edges, jnp.arange(n_lanes), side="right"), n - 1)
+        edges = jnp.cumsum(jnp.asarray(family.weights)) * n_lanes
+        return jnp.minimum(jnp.searchsorted(edges, jnp.arange(n_lanes) + 0.5, side="right"), n - 1)
     return jax.random.choice(key, n, (n_lanes,), p=family.weights)
 
 
-def family_returns(env: Env, act: ActFn, family: TaskFamily, tasks: jax.Array, keys) -> jax.Array:
+def family_returns(env: Env, act: ActFn, family: TaskFamily, tasks: jax.Array, keys,
+                   remat: bool = False, unroll: int = 1) -> jax.Array:
     """`[L]` returns of lanes playing `tasks [L]` (indices into `family`) with `keys [L]`."""
-    lane_params = jax.tree.map(lambda p: p[tasks], family.params)
-    run = jax.vmap(lambda task, tid, desc, k: episode_return(env, act, task, tid, desc, k))
+    lane_params = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
+    run = jax.vmap(lambda task, tid, desc, k: episode_return(env, act, task, tid, desc, k, remat, unroll))
     return run(lane_params, family.task_ids[tasks], family.descriptor[tasks], keys)

@@ -1,0 +1,89 @@
+"""Differentiable-rollout trainer throughput: generalist + vmapped specialists in one program.
+
+Prints a table and writes `benchmarks/results/diffrollout_<backend>.json`.
+Env steps count each simulated step once (its forward and backward pass together), summed over
+both populations. Usage:
+    python benchmarks/bench_diffrollout.py [--sizes lab,large] [--updates K] [--repeats R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+
+import jax
+
+from gensp_jax import DiffRolloutConfig, PolicyConfig, make_chunk, make_diffrollout, make_population, scalar_linear
+
+SIZES = {  # name: (n_tasks, episodes per task per update)
+    "lab": (5, 32),
+    "large": (64, 4096),
+}
+
+
+def bench(n_tasks: int, episodes: int, updates: int, repeats: int, remat: bool = False, unroll: int = 1) -> dict:
+    spec = scalar_linear(n_tasks=n_tasks)
+    policy = PolicyConfig(context="task_id")
+    cfg = DiffRolloutConfig(updates=updates * (repeats + 1), remat=remat, unroll=unroll)
+    gen = make_diffrollout(cfg, spec.env, policy.build(1, n_tasks), n_tasks * episodes)
+    sp = make_diffrollout(cfg, spec.env, policy.build(1, n_tasks, specialist=True), episodes)
+    pop = make_population(gen, sp)
+    family = spec.train
+    state = jax.jit(pop.init)(jax.random.PRNGKey(0), family)
+    t0 = time.perf_counter()
+    chunk = jax.jit(make_chunk(pop, updates), donate_argnums=0).lower(state, family).compile()
+    compile_s = time.perf_counter() - t0
+    state, _ = chunk(state, family)  # warm-up
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, metrics = chunk(state, family)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    steps = updates * 2 * n_tasks * episodes * spec.env.horizon
+    t = statistics.median(times)
+    return {"n_tasks": n_tasks, "episodes_per_task": episodes, "horizon": spec.env.horizon,
+            "updates_per_call": updates, "compile_s": compile_s, "seconds_per_update": t / updates,
+            "env_steps_per_update": steps // updates, "env_steps_per_s": steps / t,
+            "remat": remat, "unroll": unroll, "times_s": times}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--sizes", default="lab,large")
+    parser.add_argument("--updates", type=int, default=0, help="updates per timed call (0: per size default)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--remat", default="0", help="comma list of 0/1: store or recompute step activations")
+    parser.add_argument("--unroll", default="1", help="comma list of scan unroll factors")
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = parser.parse_args()
+    backend = jax.default_backend()
+    device = jax.devices()[0].device_kind
+    rows = []
+    for name in args.sizes.split(","):
+        for remat in args.remat.split(","):
+            for unroll in args.unroll.split(","):
+                n, e = SIZES[name]
+                updates = args.updates or (50 if name == "lab" else (20 if backend == "gpu" else 2))
+                r = bench(n, e, updates, args.repeats, remat=remat == "1", unroll=int(unroll))
+                rows.append({"size": name, **r})
+    print(f"backend={backend} device={device} jax={jax.__version__}")
+    print(f"{'size':>6} {'N':>4} {'eps/task':>8} {'remat':>5} {'unroll':>6} {'compile s':>9} {'ms/update':>10} {'env-steps/s':>12}")
+    for r in rows:
+        print(f"{r['size']:>6} {r['n_tasks']:>4} {r['episodes_per_task']:>8} {int(r['remat']):>5} {r['unroll']:>6} {r['compile_s']:>9.2f} "
+              f"{1e3 * r['seconds_per_update']:>10.2f} {r['env_steps_per_s']:>12.3g}")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"diffrollout_{backend}.json")
+    with open(path, "w") as f:
+        json.dump({"backend": backend, "device": device, "jax": jax.__version__, "host": platform.node(),
+                   "cpu_count": os.cpu_count(), "rows": rows}, f, indent=1)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""PPO training throughput: generalist + vmapped specialists in one program.
+
+Prints a table and writes `benchmarks/results/ppo_<backend>.json`. Env steps are the steps
+collected (both populations); each update also runs `epochs x minibatches` gradient steps over
+them. Usage: python benchmarks/bench_ppo.py [--sizes lab,large] [--updates K] [--repeats R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import jax
+
+from gensp_jax import PolicyConfig, make_chunk, make_population, scalar_linear
+from gensp_jax.train.ppo import PPOConfig, make_ppo
+
+SIZES = {"lab": (5, 64), "large": (64, 4096)}  # name: (n_tasks, episodes per task per update)
+
+
+def bench(n_tasks: int, episodes: int, updates: int, repeats: int, minibatches: int) -> dict:
+    spec = scalar_linear(n_tasks=n_tasks)
+    policy = PolicyConfig(context="task_id", head_hidden=(64, 64))
+    cfg = PPOConfig(updates=updates * (repeats + 1), minibatches=minibatches)
+    pop = make_population(make_ppo(cfg, spec.env, policy, n_tasks, n_tasks * episodes),
+                          make_ppo(cfg, spec.env, policy, n_tasks, episodes, specialist=True))
+    family = spec.train
+    state = jax.jit(pop.init)(jax.random.PRNGKey(0), family)
+    t0 = time.perf_counter()
+    chunk = jax.jit(make_chunk(pop, updates), donate_argnums=0).lower(state, family).compile()
+    compile_s = time.perf_counter() - t0
+    state, _ = chunk(state, family)
+    jax.block_until_ready(state)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state, _ = chunk(state, family)
+        jax.block_until_ready(state)
+        times.append(time.perf_counter() - t0)
+    steps = updates * 2 * n_tasks * episodes * spec.env.horizon
+    t = statistics.median(times)
+    return {"n_tasks": n_tasks, "episodes_per_task": episodes, "horizon": spec.env.horizon,
+            "epochs": cfg.epochs, "minibatches": minibatches, "updates_per_call": updates,
+            "compile_s": compile_s, "seconds_per_update": t / updates, "env_steps_per_s": steps / t,
+            "times_s": times}
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--sizes", default="lab,large")
+    parser.add_argument("--updates", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--minibatches", type=int, default=4)
+    parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = parser.parse_args()
+    backend, device = jax.default_backend(), jax.devices()[0].device_kind
+    rows = []
+    for name in args.sizes.split(","):
+        n, e = SIZES[name]
+        updates = args.updates or (20 if name == "lab" else (5 if backend == "gpu" else 1))
+        rows.append({"size": name, **bench(n, e, updates, args.repeats, args.minibatches)})
+    print(f"backend={backend} device={device} jax={jax.__version__}")
+    print(f"{'size':>6} {'N':>4} {'eps/task':>8} {'compile s':>9} {'ms/update':>10} {'env-steps/s':>12}")
+    for r in rows:
+        print(f"{r['size']:>6} {r['n_tasks']:>4} {r['episodes_per_task']:>8} {r['compile_s']:>9.2f} "
+              f"{1e3 * r['seconds_per_update']:>10.2f} {r['env_steps_per_s']:>12.3g}")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"ppo_{backend}.json")
+    with open(path, "w") as f:
+        json.dump({"backend": backend, "device": device, "jax": jax.__version__, "rows": rows}, f, indent=1)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,9 @@
+# A generalist that is told nothing about the task (problem 3's negative-transfer case).
+encoder: []
+context: none
+context_dim: 4
+context_hidden: []
+head: concat
+head_hidden: [32]
+activation: tanh
+head_penalty: 0.0

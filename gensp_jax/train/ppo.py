@@ -1,0 +1,348 @@
+"""PPO inside jit, for one parameter set and a task distribution (specialists: vmap it).
+
+One update = collect `episodes` full episodes (`lax.scan` over time, lanes drawing tasks like
+the differentiable-rollout trainer) -> `compute_gae` -> `epochs` passes of `minibatches`
+clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`, `compute_gae`,
+`normalize_advantages`, `ppo_loss`. Optional behavior-cloning term for BC+RL: see `bc.py`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from gensp_jax.policies.distributions import Categorical, Gaussian
+from gensp_jax.policies.networks import PolicyConfig, head_penalty
+from gensp_jax.tasks.base import Env, TaskFamily
+from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
+from gensp_jax.train.rollout import lane_tasks
+
+LOG_STDS = ("state_independent", "state_dependent")
+ADV_NORMS = ("batch", "per_task", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Validated `trainer` group for `name: ppo`. `updates`, `epochs`, `minibatches` and the
+    episode counts are static (loop lengths, shapes); the rest are plain numbers."""
+
+    updates: int = 200
+    epochs: int = 4
+    minibatches: int = 4
+    lr: float = 3e-3
+    lr_schedule: str = "cosine"
+    lr_final_fraction: float = 0.05
+    max_grad_norm: float = 0.5
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    log_std: str = "state_independent"
+    init_log_std: float = -0.5
+    tanh: bool = False
+    action_scale: float = 1.0
+    share_encoder: bool = False
+    normalize_obs: bool = False
+    normalize_value: bool = True
+    value_stats_decay: float = 0.9
+    reward_scale: float = 1.0
+    advantage_norm: str = "per_task"
+    task_sampling: str = "stratified"
+    max_consecutive_nonfinite: int = 10
+
+
+@struct.dataclass
+class MovingStats:
+    """Per-task exponential moving mean / variance `[N]` of the value targets, so tasks with
+    different return scales each get a well-resolved critic. Cumulative statistics (brax's
+    running_statistics) stay dominated by the huge returns of the first, diverging policies;
+    these follow the current policy's returns."""
+
+    mean: jax.Array
+    var: jax.Array
+    count: jax.Array
+
+    @classmethod
+    def create(cls, n_tasks: int):
+        return cls(mean=jnp.zeros((n_tasks,)), var=jnp.ones((n_tasks,)), count=jnp.zeros(()))
+
+    def update(self, x, task, decay: float):
+        """Fold in targets `x [B]` of lanes playing `task [B]`."""
+        onehot = jax.nn.one_hot(task, self.mean.shape[0])          # [B, N]
+        n = onehot.sum(0)
+        seen = n > 0
+        mean = (x @ onehot) / jnp.maximum(n, 1.0)
+        var = ((x**2) @ onehot) / jnp.maximum(n, 1.0) - mean**2
+        d = jnp.where((self.count > 0) & seen, decay, jnp.where(seen, 0.0, 1.0))
+        return MovingStats(mean=d * self.mean + (1 - d) * mean,
+                           var=d * self.var + (1 - d) * jnp.maximum(var, 0.0), count=self.count + 1)
+
+    def normalize(self, x, task):
+        return (x - self.mean[task]) / jnp.sqrt(self.var[task] + 1e-8)
+
+    def denormalize(self, x, task):
+        return x * jnp.sqrt(self.var[task] + 1e-8) + self.mean[task]
+
+
+@struct.dataclass
+class PPOAux:
+    """Observation statistics (brax's `RunningStatisticsState`) and value-target statistics
+    (`MovingStats`); None where that normalization is off."""
+
+    obs: Any = None
+    value: Any = None
+
+
+@struct.dataclass
+class Transition:
+    """One collected step, stacked `[T, L, ...]` by `collect` (task fields `[L]`)."""
+
+    obs: jax.Array        # normalized, as the policy saw it
+    raw_obs: jax.Array    # what the env emitted (the normalizer's statistics are of these)
+    action: jax.Array     # pre-squash sample (Gaussian) or index (categorical)
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    done: jax.Array
+
+
+def distribution_for(env: Env, cfg: PPOConfig):
+    """Categorical for envs with `n_actions`, else a (tanh-)Gaussian over `act_dim`."""
+    n_actions = getattr(env, "n_actions", None)
+    if n_actions:
+        return Categorical(n_actions)
+    return Gaussian(env.act_dim, tanh=cfg.tanh, scale=cfg.action_scale)
+
+
+def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
+    """Generalized advantage estimates over time-major `[T, L]` arrays.
+
+    delta_t = r_t + gamma (1 - d_t) V_{t+1} - V_t;  A_t = delta_t + gamma lam (1 - d_t) A_{t+1};
+    V_T = `last_value [L]`. Returns (advantages `[T, L]`, value targets A + V `[T, L]`).
+    """
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    not_done = 1.0 - dones.astype(values.dtype)
+    deltas = rewards + gamma * not_done * next_values - values
+
+    def backward(adv_next, x):
+        delta, nd = x
+        adv = delta + gamma * lam * nd * adv_next
+        return adv, adv
+
+    _, adv = jax.lax.scan(backward, jnp.zeros_like(last_value), (deltas, not_done), reverse=True)
+    return adv, adv + values
+
+
+def normalize_advantages(adv, lane_task, n_tasks: int, mode: str):
+    """`adv [T, L]` to zero mean, unit std over the batch, or over each task's lanes
+    (`lane_task [L]`) so tasks with different return scales weigh alike; `none` keeps it."""
+    if mode == "none":
+        return adv
+    if mode == "batch":
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    onehot = jax.nn.one_hot(lane_task, n_tasks)                 # [L, N]
+    count = adv.shape[0] * onehot.sum(0)                        # [N]
+    mean = (adv.sum(0) @ onehot) / jnp.maximum(count, 1.0)       # [N]
+    var = ((adv**2).sum(0) @ onehot) / jnp.maximum(count, 1.0) - mean**2
+    std = jnp.sqrt(jnp.maximum(var, 0.0)) + 1e-8
+    return (adv - (onehot @ mean)[None]) / (onehot @ std)[None]
+
+
+def ppo_loss(dist, apply, params, batch, cfg: PPOConfig):
+    """Clipped surrogate + value loss - entropy bonus on a minibatch dict of flat arrays:
+    obs `[B, obs_dim]`, task_id, descriptor, action, log_prob, advantage, target `[B]` (the
+    value target in the critic's units: normalized when `normalize_value`)."""
+    out, value = apply(params, batch["obs"], batch["task_id"], batch["descriptor"])
+    log_std = params.get("log_std")
+    logp = dist.log_prob(out, batch["action"], log_std)
+    ratio = jnp.exp(logp - batch["log_prob"])
+    adv = batch["advantage"]
+    surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv)
+    policy_loss = -surrogate.mean()
+    value_loss = 0.5 * jnp.mean((value - batch["target"]) ** 2)
+    entropy = dist.entropy(out, log_std).mean()
+    loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
+    stats = {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
+             "approx_kl": jnp.mean(batch["log_prob"] - logp),
+             "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32))}
+    return loss, stats
+
+
+def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool, cfg: PPOConfig):
+    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc) -> (out, value), dist).
+
+    Critic: a value head on the actor's encoder (`share_encoder`) or its own net of the same
+    architecture and context (a multihead policy gets per-task value heads either way)."""
+    dist = distribution_for(env, cfg)
+    n_actions = getattr(env, "n_actions", None)
+    width = n_actions or (2 * env.act_dim if cfg.log_std == "state_dependent" else env.act_dim)
+    actor = policy.build(width, n_tasks, specialist, value_head=cfg.share_encoder, out_scale=0.01)
+    critic = None if cfg.share_encoder else policy.build(1, n_tasks, specialist)
+    learn_std = isinstance(dist, Gaussian) and cfg.log_std == "state_independent"
+
+    def init(key, obs, tid, desc):
+        k_actor, k_critic = jax.random.split(key)
+        params = {"actor": actor.init(k_actor, obs, tid, desc)}
+        if critic is not None:
+            params["critic"] = critic.init(k_critic, obs, tid, desc)
+        if learn_std:
+            params["log_std"] = jnp.full((env.act_dim,), cfg.init_log_std, jnp.float32)
+        return params
+
+    def apply(params, obs, tid, desc):
+        if critic is None:
+            return actor.apply(params["actor"], obs, tid, desc)
+        return actor.apply(params["actor"], obs, tid, desc), critic.apply(params["critic"], obs, tid, desc)[..., 0]
+
+    return init, apply, dist
+
+
+def _obs_stats():
+    """brax's running statistics, imported on use (its import chain prints a line about an
+    optional mujoco-warp backend; keep that out of our output)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from brax.training.acme import running_statistics
+    return running_statistics
+
+
+@dataclasses.dataclass(frozen=True)
+class Collector:
+    """Plays `episodes` lanes of a family with a stochastic policy (`collect`)."""
+
+    env: Env
+    apply: Any
+    dist: Any
+    episodes: int
+    cfg: PPOConfig
+
+    def normalize(self, aux: PPOAux, obs):
+        if aux.obs is None:
+            return obs
+        return _obs_stats().normalize(obs, aux.obs, max_abs_value=10.0)
+
+    def value(self, aux: PPOAux, v, task):
+        """The critic's output in return units (`task`: the lanes' task index)."""
+        return v if aux.value is None else aux.value.denormalize(v, task)
+
+    def collect(self, params, aux, family: TaskFamily, key):
+        """-> (Transition `[T, L]`, lane task index `[L]`, discounted returns `[L]`)."""
+        env, L = self.env, self.episodes
+        key_tasks, key_reset, key_steps = jax.random.split(key, 3)
+        tasks = lane_tasks(key_tasks, family, L, self.cfg.task_sampling)
+        lane = jax.tree.map(lambda p: p[tasks], family.params)
+        tid, desc = family.task_ids[tasks], family.descriptor[tasks]
+        state = jax.vmap(env.reset)(jax.random.split(key_reset, L), lane)
+        log_std = params.get("log_std")
+
+        def step(carry, key_t):
+            state, disc = carry
+            k_act, k_env = jax.random.split(key_t)
+            raw_obs = jax.vmap(env.observe)(lane, state)
+            obs = self.normalize(aux, raw_obs)
+            out, value = self.apply(params, obs, tid, desc)
+            value = self.value(aux, value, tasks)
+            u = self.dist.sample(k_act, out, log_std)
+            logp = self.dist.log_prob(out, u, log_std)
+            state, reward, done = jax.vmap(env.step)(jax.random.split(k_env, L), lane, state,
+                                                     self.dist.postprocess(u))
+            tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward, done=done)
+            return (state, disc * env.discount), (tr, disc * reward)
+
+        _, (traj, disc_rewards) = jax.lax.scan(step, (state, jnp.ones(())), jax.random.split(key_steps, env.horizon))
+        # The episode ends at the horizon: the last step is terminal.
+        traj = traj.replace(done=traj.done.at[-1].set(True))
+        return traj, tasks, disc_rewards.sum(0)
+
+
+def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
+             specialist: bool = False, bc=None) -> Trainer:
+    """PPO `Trainer` over `episodes` lanes per update. `bc(apply, dist) -> bc.BCTerm` adds the
+    behavior-cloning loss for BC+RL. Metrics per update: loss, mean_return, value_loss,
+    entropy, approx_kl, clip_frac, grad_norm, nonfinite (skipped optimizer steps)."""
+    init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
+    bc = None if bc is None else bc(apply, dist)
+    steps_per_update = cfg.epochs * cfg.minibatches
+    optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction,
+                               cfg.updates * steps_per_update, cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
+    collector = Collector(env, apply, dist, episodes, cfg)
+    n_samples = env.horizon * episodes
+    if n_samples % cfg.minibatches:
+        raise ValueError(f"trainer.minibatches: {cfg.minibatches} must divide horizon x episodes = {n_samples}")
+
+    def init(key, family: TaskFamily) -> TrainState:
+        key_params, key_train = jax.random.split(key)
+        obs = jnp.zeros((env.obs_dim,), jnp.float32)
+        params = init_net(key_params, obs, jnp.zeros((), jnp.int32), family.descriptor[0])
+        stats = lambda shape: _obs_stats().init_state(jax.ShapeDtypeStruct(shape, jnp.float32))
+        aux = PPOAux(obs=stats((env.obs_dim,)) if cfg.normalize_obs else None,
+                     value=MovingStats.create(family.n_tasks) if cfg.normalize_value else None)
+        return TrainState(params=params, opt_state=optimizer.init(params), key=key_train,
+                          step=jnp.zeros((), jnp.int32), aux=aux)
+
+    def minibatch_loss(params, batch, family, alpha, key):
+        rl, stats = ppo_loss(dist, apply, params, batch, cfg)
+        loss = alpha * rl + policy.head_penalty * head_penalty(params["actor"])
+        if bc is not None:
+            bc_loss = bc.loss(params, family, key)
+            stats = {**stats, "bc_loss": bc_loss}
+            loss = loss + bc_loss
+        return loss, stats
+
+    def update(state: TrainState, family: TaskFamily):
+        key, key_collect, key_perm, key_bc = jax.random.split(state.key, 4)
+        traj, tasks, returns = collector.collect(state.params, state.aux, family, key_collect)
+        # Episodes end at the horizon (last step terminal), so nothing is bootstrapped.
+        adv, target = compute_gae(traj.reward * cfg.reward_scale, traj.value, traj.done,
+                                  jnp.zeros((episodes,)), env.discount, cfg.gae_lambda)
+        adv = normalize_advantages(adv, tasks, family.n_tasks, cfg.advantage_norm)
+        n = env.horizon * episodes
+        flat = lambda x: x.reshape((n,) + x.shape[2:])
+        per_lane = lambda x: flat(jnp.broadcast_to(x[None], (env.horizon,) + x.shape))
+        aux = state.aux
+        if aux.value is not None:  # targets in the critic's units; statistics updated after
+            aux = aux.replace(value=aux.value.update(flat(target), per_lane(tasks), cfg.value_stats_decay))
+        critic_target = flat(target) if aux.value is None else aux.value.normalize(flat(target), per_lane(tasks))
+        data = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
+                "advantage": flat(adv), "target": critic_target,
+                "task_id": per_lane(family.task_ids[tasks]), "descriptor": per_lane(family.descriptor[tasks])}
+        alpha = 1.0 if bc is None else bc.alpha(state.step)
+
+        def minibatch(carry, inputs):
+            params, opt_state = carry
+            batch, k = inputs
+            (loss, stats), grads = jax.value_and_grad(minibatch_loss, has_aux=True)(
+                params, batch, family, alpha, k)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            params = optax.apply_updates(params, updates)
+            stats = {**stats, "loss": loss, "grad_norm": optax.tree.norm(grads),
+                     "nonfinite": nonfinite_flag(opt_state)}
+            return (params, opt_state), stats
+
+        def epoch(carry, key_epoch):
+            key_order, key_mb = jax.random.split(key_epoch)
+            order = jax.random.permutation(key_order, n).reshape(cfg.minibatches, -1)
+            batches = jax.tree.map(lambda x: x[order], data)
+            return jax.lax.scan(minibatch, carry, (batches, jax.random.split(key_mb, cfg.minibatches)))
+
+        (params, opt_state), stats = jax.lax.scan(
+            epoch, (state.params, state.opt_state), jax.random.split(key_perm, cfg.epochs))
+        if aux.obs is not None:  # after the update, so the batch's log-probs stayed consistent
+            aux = aux.replace(obs=_obs_stats().update(aux.obs, traj.raw_obs, std_min_value=1e-3))
+        metrics = {k: v.mean() for k, v in stats.items() if k != "nonfinite"}
+        metrics.update(mean_return=returns.mean(), nonfinite=stats["nonfinite"].sum())
+        new = state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1, aux=aux)
+        return new, metrics
+
+    def act(state: TrainState, obs, task_id, descriptor):
+        out, _ = apply(state.params, collector.normalize(state.aux, obs), task_id, descriptor)
+        return dist.mode(out, state.params.get("log_std"))
+
+    return Trainer(init=init, update=update, act=act)

@@ -1,0 +1,165 @@
+"""PPO, behavior cloning and BC+RL: hand-checked pieces and structural equalities."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gensp_jax import PolicyConfig, make_population, scalar_linear, vmap_trainer
+from gensp_jax import evaluate as ev
+from gensp_jax.oracles import lqr
+from gensp_jax.policies.distributions import Categorical, Gaussian
+from gensp_jax.tasks.bandit import bandit as make_bandit
+from gensp_jax.train import bc
+from gensp_jax.train.base import policy_state
+from gensp_jax.train.ppo import PPOConfig, compute_gae, make_ppo, normalize_advantages, ppo_loss
+
+
+def test_gae_hand_computed():
+    # T=3, one lane, gamma=0.9, lambda=0.5, episode ends at t=2 (done), so V_3 is ignored.
+    r = jnp.array([[1.0], [2.0], [3.0]])
+    v = jnp.array([[0.5], [1.0], [1.5]])
+    d = jnp.array([[0.0], [0.0], [1.0]])
+    adv, target = compute_gae(r, v, d, jnp.array([100.0]), 0.9, 0.5)
+    # deltas: d2 = 3 - 1.5 = 1.5; d1 = 2 + 0.9*1.5 - 1.0 = 2.35; d0 = 1 + 0.9*1.0 - 0.5 = 1.4
+    # A2 = 1.5; A1 = 2.35 + 0.45*1.5 = 3.025; A0 = 1.4 + 0.45*3.025 = 2.76125
+    np.testing.assert_allclose(adv[:, 0], [2.76125, 3.025, 1.5], rtol=1e-6)
+    np.testing.assert_allclose(target[:, 0], [3.26125, 4.025, 3.0], rtol=1e-6)
+    # Without done, the last step bootstraps from last_value: A2 = 3 + 0.9*100 - 1.5.
+    adv2, _ = compute_gae(r, v, jnp.zeros_like(d), jnp.array([100.0]), 0.9, 0.5)
+    assert float(adv2[2, 0]) == pytest.approx(91.5)
+
+
+def test_ppo_clipped_loss_matches_direct_formula():
+    dist = Gaussian(1)
+    rng = np.random.default_rng(0)
+    B = 64
+    mean_new = rng.normal(size=(B, 1)).astype(np.float32)
+    batch = {"obs": jnp.asarray(mean_new), "task_id": jnp.zeros(B, jnp.int32), "descriptor": jnp.zeros((B, 1)),
+             "action": jnp.asarray(rng.normal(size=(B, 1)), jnp.float32),
+             "log_prob": jnp.asarray(rng.normal(size=B) - 1.5, jnp.float32),
+             "advantage": jnp.asarray(rng.normal(size=B), jnp.float32),
+             "target": jnp.asarray(rng.normal(size=B), jnp.float32)}
+    value = jnp.asarray(rng.normal(size=B), jnp.float32)
+    apply = lambda p, obs, tid, desc: (obs, value)  # the "network" returns the obs as its mean
+    params = {"log_std": jnp.array([-0.3])}
+    cfg = PPOConfig(clip_eps=0.2, vf_coef=0.5, ent_coef=0.01)
+    loss, stats = ppo_loss(dist, apply, params, batch, cfg)
+    # Direct formula in float64.
+    s = np.exp(-0.3)
+    a, m = np.asarray(batch["action"], np.float64)[:, 0], mean_new[:, 0].astype(np.float64)
+    logp = -0.5 * ((a - m) / s) ** 2 - np.log(s) - 0.5 * np.log(2 * np.pi)
+    ratio = np.exp(logp - np.asarray(batch["log_prob"], np.float64))
+    A = np.asarray(batch["advantage"], np.float64)
+    pl = -np.mean(np.minimum(ratio * A, np.clip(ratio, 0.8, 1.2) * A))
+    vl = 0.5 * np.mean((np.asarray(value, np.float64) - np.asarray(batch["target"], np.float64)) ** 2)
+    ent = np.log(s) + 0.5 * (1 + np.log(2 * np.pi))
+    assert float(stats["policy_loss"]) == pytest.approx(pl, rel=1e-5)
+    assert float(stats["value_loss"]) == pytest.approx(vl, rel=1e-5)
+    assert float(loss) == pytest.approx(pl + 0.5 * vl - 0.01 * ent, rel=1e-5)
+    assert 0.0 < float(stats["clip_frac"]) < 1.0  # the data exercises both branches of the clip
+
+
+def test_tanh_gaussian_log_prob_is_change_of_variables():
+    dist = Gaussian(1, tanh=True, scale=2.0)
+    out, u = jnp.array([[0.3]]), jnp.array([[0.7]])
+    base = Gaussian(1).log_prob(out, u, jnp.array([0.1]))
+    a_prime = 2.0 * (1 - np.tanh(0.7) ** 2)  # d a / d u
+    assert float(dist.log_prob(out, u, jnp.array([0.1]))[0]) == pytest.approx(float(base[0]) - np.log(a_prime), rel=1e-5)
+
+
+def test_per_task_advantage_normalization():
+    adv = jnp.array([[1.0, 100.0, 3.0, 300.0]])  # lanes 0, 2 are task 0; lanes 1, 3 task 1
+    out = normalize_advantages(adv, jnp.array([0, 1, 0, 1]), 2, "per_task")
+    np.testing.assert_allclose(out[0], [-1, -1, 1, 1], atol=1e-5)
+
+
+def _probe_cfg(**kw):
+    return PPOConfig(updates=60, epochs=4, minibatches=1, lr=1e-2, normalize_value=False, **kw)
+
+
+def test_probe_env_value_is_learned():
+    """Constant reward 1, one step: the critic must learn V = 1 (no value normalization)."""
+    spec = make_bandit(n_tasks=1, n_arms=2, reward_tables=[[1.0, 1.0]])
+    trainer = make_ppo(_probe_cfg(), spec.env, PolicyConfig(context="none", head_hidden=(8,)), 1, 64)
+    state = trainer.init(jax.random.PRNGKey(0), spec.train)
+    step = jax.jit(trainer.update)
+    for _ in range(60):
+        state, metrics = step(state, spec.train)
+    from gensp_jax.train.ppo import make_networks
+
+    _, apply, _ = make_networks(PolicyConfig(context="none", head_hidden=(8,)), spec.env, 1, False, _probe_cfg())
+    _, value = apply(state.params, jnp.zeros((1,)), jnp.zeros((), jnp.int32), spec.train.descriptor[0])
+    assert float(value) == pytest.approx(1.0, abs=0.02)  # Adam at lr 1e-2 on a constant target
+    assert float(metrics["mean_return"]) == 1.0
+
+
+def test_vmapped_ppo_specialists_equal_solo_runs():
+    spec = scalar_linear(n_tasks=3, horizon=5)
+    cfg = PPOConfig(updates=3, epochs=2, minibatches=2)
+    one = make_ppo(cfg, spec.env, PolicyConfig(context="none", head_hidden=(8,)), 3, 8, specialist=True)
+    many = vmap_trainer(one)
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    fam = spec.train
+    state = many.init(keys, fam.singletons())
+    for _ in range(3):
+        state, _ = jax.jit(many.update)(state, fam.singletons())
+    for i in range(3):
+        solo = one.init(keys[i], fam.take(jnp.array([i])).replace(task_ids=jnp.zeros(1, jnp.int32)))
+        for _ in range(3):
+            solo, _ = jax.jit(one.update)(solo, fam.take(jnp.array([i])).replace(task_ids=jnp.zeros(1, jnp.int32)))
+        jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=2e-5), state.params, solo.params)
+
+
+def test_bc_recovers_linear_expert_from_noiseless_data():
+    """A stationary LQR expert u = -K x, recorded without process noise, is recovered exactly by
+    a linear Gaussian policy (no hidden layer): the NLL's mean term is least squares."""
+    spec = scalar_linear(n_tasks=2, horizon=10, noise_std=0.0)
+    fam = spec.train
+    K = jax.vmap(lambda t: lqr.stationary_gain(t, spec.env.discount))(fam.params)  # [2, 1, 1]
+    expert = lambda k, obs, tid, desc, t: -k @ obs
+    obs, actions = bc.record_expert(spec.env, expert, K, fam, 4, jax.random.PRNGKey(0))
+    demos = bc.demos_from_episodes(obs, actions, [4, 4])
+    cfg = bc.BCConfig(updates=600, lr=3e-2, lr_schedule="cosine", lr_final_fraction=1e-3, init_log_std=0.0)
+    trainer = bc.make_bc(cfg, spec.env, PolicyConfig(context="none", head_hidden=()), 2, specialist=True)
+    one = fam.take(jnp.array([1])).replace(data=jax.tree.map(lambda d: d[1:2], demos),
+                                           task_ids=jnp.zeros(1, jnp.int32))
+    state = trainer.init(jax.random.PRNGKey(1), one)
+    step = jax.jit(trainer.update)
+    for _ in range(600):
+        state, m = step(state, one)
+    w = state.params["actor"]["params"]["head"]["Dense_0"]
+    assert float(w["kernel"][0, 0]) == pytest.approx(-float(K[1, 0, 0]), abs=1e-3)
+    assert abs(float(w["bias"][0])) < 1e-3
+
+
+def test_demos_round_trip(tmp_path):
+    spec = scalar_linear(n_tasks=3, horizon=4)
+    policy_fn, params, name = ev.oracle_expert(spec, spec.train)
+    obs, actions = bc.record_expert(spec.env, policy_fn, params, spec.train, 3, jax.random.PRNGKey(0))
+    demos = bc.demos_from_episodes(obs, actions, [1, 3, 2])
+    path = str(tmp_path / "demos.npz")
+    bc.save_demos(path, demos, {"family": "scalar_linear", "n_tasks": 3, "expert": name})
+    loaded, meta = bc.load_demos(path, n_tasks=3)
+    assert meta["format"] == bc.DEMOS_FORMAT and meta["version"] == bc.DEMOS_VERSION
+    assert np.asarray(loaded.mask).sum(1).tolist() == [4, 12, 8]  # n_i episodes x horizon 4
+    m = np.asarray(demos.mask) > 0
+    np.testing.assert_array_equal(np.asarray(loaded.obs)[m], np.asarray(demos.obs)[m])
+    np.testing.assert_array_equal(np.asarray(loaded.action)[m], np.asarray(demos.action)[m])
+    with pytest.raises(ValueError, match="trainer.dataset"):
+        bc.load_demos(path, n_tasks=4)
+
+
+def test_bc_rl_alpha_schedule():
+    term = bc.BCTerm(bc.BCRLConfig(updates=10, alpha_start=0.0, alpha_end=1.0, bc_pretrain_updates=2), None, None)
+    assert [float(term.alpha(s)) for s in (0, 1, 2, 6, 10)] == pytest.approx([0, 0, 0, 0.5, 1.0])
+
+
+def test_categorical_mode_and_entropy():
+    d = Categorical(3)
+    logits = jnp.log(jnp.array([0.2, 0.5, 0.3]))
+    assert int(d.mode(logits)) == 1
+    assert float(d.entropy(logits)) == pytest.approx(-(0.2 * np.log(0.2) + 0.5 * np.log(0.5) + 0.3 * np.log(0.3)), rel=1e-5)
+    assert float(d.log_prob(logits, jnp.array(2))) == pytest.approx(np.log(0.3), rel=1e-5)
