@@ -43,7 +43,7 @@ def test_ppo_clipped_loss_matches_direct_formula():
              "advantage": jnp.asarray(rng.normal(size=B), jnp.float32),
              "target": jnp.asarray(rng.normal(size=B), jnp.float32)}
     value = jnp.asarray(rng.normal(size=B), jnp.float32)
-    apply = lambda p, obs, tid, desc: (obs, value)  # the "network" returns the obs as its mean
+    apply = lambda p, obs, tid, desc, time=None: (obs, value)  # the "network" returns the obs as its mean
     params = {"log_std": jnp.array([-0.3])}
     cfg = PPOConfig(clip_eps=0.2, vf_coef=0.5, ent_coef=0.01)
     loss, stats = ppo_loss(dist, apply, params, batch, cfg)

@@ -11,3 +11,5 @@ name: seed_lab
 budget:
   mode: matched_per_task
   episodes_per_task: 32
+run:
+  checkpoint_every_chunks: 10

@@ -19,6 +19,7 @@ share_encoder: false           # critic as a second head on the actor's encoder
 normalize_obs: false           # brax running statistics of observations
 normalize_value: true          # per-task moving statistics of value targets
 value_stats_decay: 0.9
+critic_time: true             # the critic also sees the time elapsed (finite-horizon values)
 reward_scale: 1.0
 advantage_norm: per_task       # per_task | batch | none
 task_sampling: stratified

@@ -50,6 +50,7 @@ class PPOConfig:
     normalize_obs: bool = False
     normalize_value: bool = True
     value_stats_decay: float = 0.9
+    critic_time: bool = True
     reward_scale: float = 1.0
     advantage_norm: str = "per_task"
     task_sampling: str = "stratified"
@@ -157,7 +158,7 @@ def ppo_loss(dist, apply, params, batch, cfg: PPOConfig):
     """Clipped surrogate + value loss - entropy bonus on a minibatch dict of flat arrays:
     obs `[B, obs_dim]`, task_id, descriptor, action, log_prob, advantage, target `[B]` (the
     value target in the critic's units: normalized when `normalize_value`)."""
-    out, value = apply(params, batch["obs"], batch["task_id"], batch["descriptor"])
+    out, value = apply(params, batch["obs"], batch["task_id"], batch["descriptor"], batch.get("time"))
     log_std = params.get("log_std")
     logp = dist.log_prob(out, batch["action"], log_std)
     ratio = jnp.exp(logp - batch["log_prob"])
@@ -174,30 +175,42 @@ def ppo_loss(dist, apply, params, batch, cfg: PPOConfig):
 
 
 def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool, cfg: PPOConfig):
-    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc) -> (out, value), dist).
+    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc, time=None) ->
+    (out, value), dist).
 
     Critic: a value head on the actor's encoder (`share_encoder`) or its own net of the same
-    architecture and context (a multihead policy gets per-task value heads either way)."""
+    architecture and context (a multihead policy gets per-task value heads either way). With
+    `critic_time`, the separate critic also reads the fraction of the episode elapsed `time`
+    (`[...]` in [0, 1)): a finite-horizon value depends on the time to go, which the actor's
+    observation does not show."""
     dist = distribution_for(env, cfg)
     n_actions = getattr(env, "n_actions", None)
     width = n_actions or (2 * env.act_dim if cfg.log_std == "state_dependent" else env.act_dim)
     actor = policy.build(width, n_tasks, specialist, value_head=cfg.share_encoder, out_scale=0.01)
     critic = None if cfg.share_encoder else policy.build(1, n_tasks, specialist)
     learn_std = isinstance(dist, Gaussian) and cfg.log_std == "state_independent"
+    timed = cfg.critic_time and critic is not None
+
+    def critic_input(obs, time):
+        if not timed:
+            return obs
+        time = jnp.zeros(obs.shape[:-1]) if time is None else jnp.broadcast_to(time, obs.shape[:-1])
+        return jnp.concatenate([obs, time[..., None]], axis=-1)
 
     def init(key, obs, tid, desc):
         k_actor, k_critic = jax.random.split(key)
         params = {"actor": actor.init(k_actor, obs, tid, desc)}
         if critic is not None:
-            params["critic"] = critic.init(k_critic, obs, tid, desc)
+            params["critic"] = critic.init(k_critic, critic_input(obs, None), tid, desc)
         if learn_std:
             params["log_std"] = jnp.full((env.act_dim,), cfg.init_log_std, jnp.float32)
         return params
 
-    def apply(params, obs, tid, desc):
+    def apply(params, obs, tid, desc, time=None):
         if critic is None:
             return actor.apply(params["actor"], obs, tid, desc)
-        return actor.apply(params["actor"], obs, tid, desc), critic.apply(params["critic"], obs, tid, desc)[..., 0]
+        value = critic.apply(params["critic"], critic_input(obs, time), tid, desc)[..., 0]
+        return actor.apply(params["actor"], obs, tid, desc), value
 
     return init, apply, dist
 
@@ -242,12 +255,13 @@ class Collector:
         state = jax.vmap(env.reset)(jax.random.split(key_reset, L), lane)
         log_std = params.get("log_std")
 
-        def step(carry, key_t):
+        def step(carry, inputs):
+            key_t, t = inputs
             state, disc = carry
             k_act, k_env = jax.random.split(key_t)
             raw_obs = jax.vmap(env.observe)(lane, state)
             obs = self.normalize(aux, raw_obs)
-            out, value = self.apply(params, obs, tid, desc)
+            out, value = self.apply(params, obs, tid, desc, t / env.horizon)
             value = self.value(aux, value, tasks)
             u = self.dist.sample(k_act, out, log_std)
             logp = self.dist.log_prob(out, u, log_std)
@@ -256,7 +270,8 @@ class Collector:
             tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward, done=done)
             return (state, disc * env.discount), (tr, disc * reward)
 
-        _, (traj, disc_rewards) = jax.lax.scan(step, (state, jnp.ones(())), jax.random.split(key_steps, env.horizon))
+        xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
+        _, (traj, disc_rewards) = jax.lax.scan(step, (state, jnp.ones(())), xs)
         # The episode ends at the horizon: the last step is terminal.
         traj = traj.replace(done=traj.done.at[-1].set(True))
         return traj, tasks, disc_rewards.sum(0)
@@ -312,7 +327,8 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         critic_target = flat(target) if aux.value is None else aux.value.normalize(flat(target), per_lane(tasks))
         data = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
                 "advantage": flat(adv), "target": critic_target,
-                "task_id": per_lane(family.task_ids[tasks]), "descriptor": per_lane(family.descriptor[tasks])}
+                "task_id": per_lane(family.task_ids[tasks]), "descriptor": per_lane(family.descriptor[tasks]),
+                "time": flat(jnp.broadcast_to((jnp.arange(env.horizon) / env.horizon)[:, None], (env.horizon, episodes)))}
         alpha = 1.0 if bc is None else bc.alpha(state.step)
 
         def minibatch(carry, inputs):
