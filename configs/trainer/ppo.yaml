@@ -5,7 +5,7 @@ epochs: 4
 minibatches: 4
 lr: 0.003
 lr_schedule: cosine
-lr_final_fraction: 0.05
+lr_final_fraction: 0.001
 max_grad_norm: 0.5
 gae_lambda: 0.95
 clip_eps: 0.2
