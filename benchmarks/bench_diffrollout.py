@@ -12,12 +12,11 @@ import argparse
 import json
 import os
 import platform
-import statistics
-import time
 
 import jax
+from timing import time_population
 
-from gensp_jax import DiffRolloutConfig, PolicyConfig, make_chunk, make_diffrollout, make_population, scalar_linear
+from gensp_jax import DiffRolloutConfig, PolicyConfig, make_diffrollout, make_population, scalar_linear
 
 SIZES = {  # name: (n_tasks, episodes per task per update)
     "lab": (5, 32),
@@ -32,25 +31,13 @@ def bench(n_tasks: int, episodes: int, updates: int, repeats: int, remat: bool =
     gen = make_diffrollout(cfg, spec.env, policy.build(1, n_tasks), n_tasks * episodes)
     sp = make_diffrollout(cfg, spec.env, policy.build(1, n_tasks, specialist=True), episodes)
     pop = make_population(gen, sp)
-    family = spec.train
-    state = jax.jit(pop.init)(jax.random.PRNGKey(0), family)
-    t0 = time.perf_counter()
-    chunk = jax.jit(make_chunk(pop, updates), donate_argnums=0).lower(state, family).compile()
-    compile_s = time.perf_counter() - t0
-    state, _ = chunk(state, family)  # warm-up
-    jax.block_until_ready(state)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, metrics = chunk(state, family)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t0)
-    steps = updates * 2 * n_tasks * episodes * spec.env.horizon
-    t = statistics.median(times)
+    timing = time_population(pop, spec.train, updates, repeats)
+    t = timing["seconds_per_call"]
+    steps = updates * 2 * n_tasks * episodes * spec.env.horizon  # both populations
     return {"n_tasks": n_tasks, "episodes_per_task": episodes, "horizon": spec.env.horizon,
-            "updates_per_call": updates, "compile_s": compile_s, "seconds_per_update": t / updates,
+            "updates_per_call": updates, "compile_s": timing["compile_s"], "seconds_per_update": t / updates,
             "env_steps_per_update": steps // updates, "env_steps_per_s": steps / t,
-            "remat": remat, "unroll": unroll, "times_s": times}
+            "remat": remat, "unroll": unroll, "times_s": timing["times_s"]}
 
 
 def main():

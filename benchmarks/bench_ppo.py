@@ -10,12 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
 
 import jax
+from timing import time_population
 
-from gensp_jax import PolicyConfig, make_chunk, make_population, scalar_linear
+from gensp_jax import PolicyConfig, make_population, scalar_linear
 from gensp_jax.train.ppo import PPOConfig, make_ppo
 
 SIZES = {"lab": (5, 64), "large": (64, 4096)}  # name: (n_tasks, episodes per task per update)
@@ -27,25 +26,13 @@ def bench(n_tasks: int, episodes: int, updates: int, repeats: int, minibatches: 
     cfg = PPOConfig(updates=updates * (repeats + 1), minibatches=minibatches)
     pop = make_population(make_ppo(cfg, spec.env, policy, n_tasks, n_tasks * episodes),
                           make_ppo(cfg, spec.env, policy, n_tasks, episodes, specialist=True))
-    family = spec.train
-    state = jax.jit(pop.init)(jax.random.PRNGKey(0), family)
-    t0 = time.perf_counter()
-    chunk = jax.jit(make_chunk(pop, updates), donate_argnums=0).lower(state, family).compile()
-    compile_s = time.perf_counter() - t0
-    state, _ = chunk(state, family)
-    jax.block_until_ready(state)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, _ = chunk(state, family)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t0)
-    steps = updates * 2 * n_tasks * episodes * spec.env.horizon
-    t = statistics.median(times)
+    timing = time_population(pop, spec.train, updates, repeats)
+    t = timing["seconds_per_call"]
+    steps = updates * 2 * n_tasks * episodes * spec.env.horizon  # both populations
     return {"n_tasks": n_tasks, "episodes_per_task": episodes, "horizon": spec.env.horizon,
             "epochs": cfg.epochs, "minibatches": minibatches, "updates_per_call": updates,
-            "compile_s": compile_s, "seconds_per_update": t / updates, "env_steps_per_s": steps / t,
-            "times_s": times}
+            "compile_s": timing["compile_s"], "seconds_per_update": t / updates, "env_steps_per_s": steps / t,
+            "times_s": timing["times_s"]}
 
 
 def main():
