@@ -250,7 +250,7 @@ class Collector:
         env, L = self.env, self.episodes
         key_tasks, key_reset, key_steps = jax.random.split(key, 3)
         tasks = lane_tasks(key_tasks, family, L, self.cfg.task_sampling)
-        lane = jax.tree.map(lambda p: p[tasks], family.params)
+        lane = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
         tid, desc = family.task_ids[tasks], family.descriptor[tasks]
         state = jax.vmap(env.reset)(jax.random.split(key_reset, L), lane)
         log_std = params.get("log_std")
@@ -322,7 +322,7 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         flat = lambda x: x.reshape((n,) + x.shape[2:])
         per_lane = lambda x: flat(jnp.broadcast_to(x[None], (env.horizon,) + x.shape))
         aux = state.aux
-        if aux.value is not None:  # targets in the critic's units; statistics updated after
+        if aux.value is not None:  # targets in the critic's units, statistics including this batch
             aux = aux.replace(value=aux.value.update(flat(target), per_lane(tasks), cfg.value_stats_decay))
         critic_target = flat(target) if aux.value is None else aux.value.normalize(flat(target), per_lane(tasks))
         data = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
