@@ -242,3 +242,20 @@ def test_sigterm_checkpoints_and_resume_equals_uninterrupted(tmp_path, cache_dir
         assert a["populations"][pop]["per_task"] == b["populations"][pop]["per_task"]
     rows = [json.loads(line) for line in metrics.read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(10, updates + 1, 10))
+
+
+def test_nonfinite_state_is_named_and_never_checkpointed(tmp_path, capsys, monkeypatch):
+    """An overflowing task (a = 1e30): that specialist and the generalist (which trains on every
+    task) go non-finite once apply_if_finite gives up; the run stops with one line, exit 3,
+    and no checkpoint of the bad state exists."""
+    run_dir = tmp_path / "nan"
+    monkeypatch.setattr(sys, "argv", ["gensp-train", "family.a_values=[0.9,1e30]", "trainer.updates=40",
+                                      "run.chunk_updates=20", "trainer.max_consecutive_nonfinite=2",
+                                      "family.horizon=4", "budget.episodes_per_task=2", "run.progress=false",
+                                      f"run_dir={run_dir}"])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.train_main()
+    assert exit_info.value.code == 3
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "generalist" in err and "specialist 1" in err and "specialist 0" not in err
+    assert not os.path.exists(run_dir / "checkpoints") or not os.listdir(run_dir / "checkpoints")

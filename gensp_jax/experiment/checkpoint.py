@@ -16,10 +16,25 @@ def _ocp():
     return ocp
 
 
+class NonFiniteState(FloatingPointError):
+    """The train state holds NaN or inf: it is never written into a checkpoint."""
+
+
 def all_finite(tree) -> bool:
     """True when every floating leaf of `tree` is finite (host check, once per save)."""
     leaves = [np.asarray(x) for x in jax.tree.leaves(tree)]
     return all(np.all(np.isfinite(x)) for x in leaves if np.issubdtype(x.dtype, np.floating))
+
+
+def nonfinite_members(state) -> list[str]:
+    """Which population members hold non-finite values: "generalist", "specialist 3", ..."""
+    out = [] if all_finite(state.generalist) else ["generalist"]
+    bad = np.zeros((), bool)
+    for x in jax.tree.leaves(state.specialists):
+        x = np.asarray(x)
+        if np.issubdtype(x.dtype, np.floating) and x.ndim:
+            bad = bad | ~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+    return out + [f"specialist {i}" for i in np.flatnonzero(bad)]
 
 
 class Checkpointer:
@@ -37,7 +52,10 @@ class Checkpointer:
     def save(self, step: int, state, config: dict) -> None:
         """Save (asynchronously); refuses a state with non-finite values."""
         if not all_finite(state):
-            raise FloatingPointError(f"refusing to checkpoint step {step}: the state holds non-finite values")
+            last = self.latest_step()
+            kept = "no checkpoint was written" if last is None else f"the last checkpoint is update {last}"
+            raise NonFiniteState(f"non-finite values at update {step} in: {', '.join(nonfinite_members(state))}; "
+                                 f"not checkpointed ({kept})")
         ocp = _ocp()
         self._manager.save(step, args=ocp.args.Composite(
             state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(config)), force=True)

@@ -12,6 +12,7 @@ import sys
 
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "configs"))
 EXIT_BAD_INPUT = 2
+EXIT_DIVERGED = 3
 
 
 def fail(message: str) -> None:
@@ -45,6 +46,8 @@ def _train_task(cfg) -> None:
     from gensp_jax.experiment.report import format_table
     from gensp_jax.experiment.run import train
 
+    from gensp_jax.experiment.checkpoint import NonFiniteState
+
     try:
         config = OmegaConf.to_container(cfg, resolve=True)
         config.pop("hydra", None)
@@ -52,6 +55,9 @@ def _train_task(cfg) -> None:
         report = train(exp_cfg, config)
     except ConfigError as e:
         fail(str(e))
+    except NonFiniteState as e:  # training diverged: say who, keep the last good checkpoint
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(EXIT_DIVERGED)
     except Exception as e:  # OmegaConf interpolation / type errors are bad input too
         if type(e).__module__.startswith("omegaconf"):
             fail(str(e).splitlines()[0])
