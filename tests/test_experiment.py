@@ -184,6 +184,15 @@ def test_discrete_family_needs_a_sampling_trainer(tmp_path, capsys, monkeypatch)
     assert not os.path.exists(tmp_path / "b" / "config.json")
 
 
+def test_family_builder_errors_are_config_errors(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["gensp-train", "family=bandit", "trainer=ppo", "family.reward_tables=[[1,0]]",
+                                      f"run_dir={tmp_path}/b"])
+    with pytest.raises(SystemExit) as exit_info:
+        cli.train_main()
+    assert exit_info.value.code == 2
+    assert "family.reward_tables: shape (1, 2), expected (2, 2)" in capsys.readouterr().err
+
+
 def test_bad_input_subprocess_has_no_traceback(tmp_path):
     proc = subprocess.run([sys.executable, "-c", "from gensp_jax.experiment.cli import train_main; train_main()",
                            "family.n_tasks=-1", f"run_dir={tmp_path}/x"], capture_output=True, text=True, timeout=120)

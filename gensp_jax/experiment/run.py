@@ -91,7 +91,11 @@ def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
 
 
 def build(cfg: ExperimentConfig) -> Experiment:
-    spec = FAMILIES[cfg.family](**cfg.family_kwargs)
+    try:
+        spec = FAMILIES[cfg.family](**cfg.family_kwargs)
+    except ValueError as e:  # e.g. reward tables of the wrong shape
+        field, _, message = str(e).partition(": ")
+        raise ConfigError(field if message else "family", message or str(e)) from None
     gen, one = build_trainers(cfg, spec)
     family, meta = spec.train, None
     if cfg.trainer_name in ("bc", "bc_rl"):
