@@ -9,12 +9,10 @@ both populations. Usage:
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 
 import jax
-from timing import time_population
+from timing import report, time_population
 
 from gensp_jax import DiffRolloutConfig, PolicyConfig, make_diffrollout, make_population, scalar_linear
 
@@ -50,7 +48,6 @@ def main():
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = parser.parse_args()
     backend = jax.default_backend()
-    device = jax.devices()[0].device_kind
     rows = []
     for name in args.sizes.split(","):
         for remat in args.remat.split(","):
@@ -59,18 +56,7 @@ def main():
                 updates = args.updates or (50 if name == "lab" else (20 if backend == "gpu" else 2))
                 r = bench(n, e, updates, args.repeats, remat=remat == "1", unroll=int(unroll))
                 rows.append({"size": name, **r})
-    print(f"backend={backend} device={device} jax={jax.__version__}")
-    print(f"{'size':>6} {'N':>4} {'eps/task':>8} {'remat':>5} {'unroll':>6} {'compile s':>9} {'ms/update':>10} {'env-steps/s':>12}")
-    for r in rows:
-        print(f"{r['size']:>6} {r['n_tasks']:>4} {r['episodes_per_task']:>8} {int(r['remat']):>5} {r['unroll']:>6} {r['compile_s']:>9.2f} "
-              f"{1e3 * r['seconds_per_update']:>10.2f} {r['env_steps_per_s']:>12.3g}")
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, f"diffrollout_{backend}.json")
-    with open(path, "w") as f:
-        json.dump({"backend": backend, "device": device, "jax": jax.__version__, "host": platform.node(),
-                   "cpu_count": os.cpu_count(), "rows": rows}, f, indent=1)
-    print(f"wrote {path}")
-
+    report("diffrollout", rows, args.out, extra_columns=[("remat", "remat", "{:>5}"), ("unroll", "unroll", "{:>6}")])
 
 if __name__ == "__main__":
     main()

@@ -8,11 +8,10 @@ them. Usage: python benchmarks/bench_ppo.py [--sizes lab,large] [--updates K] [-
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import jax
-from timing import time_population
+from timing import report, time_population
 
 from gensp_jax import PolicyConfig, make_population, scalar_linear
 from gensp_jax.train.ppo import PPOConfig, make_ppo
@@ -43,23 +42,13 @@ def main():
     parser.add_argument("--minibatches", type=int, default=4)
     parser.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = parser.parse_args()
-    backend, device = jax.default_backend(), jax.devices()[0].device_kind
+    backend = jax.default_backend()
     rows = []
     for name in args.sizes.split(","):
         n, e = SIZES[name]
         updates = args.updates or (20 if name == "lab" else (5 if backend == "gpu" else 1))
         rows.append({"size": name, **bench(n, e, updates, args.repeats, args.minibatches)})
-    print(f"backend={backend} device={device} jax={jax.__version__}")
-    print(f"{'size':>6} {'N':>4} {'eps/task':>8} {'compile s':>9} {'ms/update':>10} {'env-steps/s':>12}")
-    for r in rows:
-        print(f"{r['size']:>6} {r['n_tasks']:>4} {r['episodes_per_task']:>8} {r['compile_s']:>9.2f} "
-              f"{1e3 * r['seconds_per_update']:>10.2f} {r['env_steps_per_s']:>12.3g}")
-    os.makedirs(args.out, exist_ok=True)
-    path = os.path.join(args.out, f"ppo_{backend}.json")
-    with open(path, "w") as f:
-        json.dump({"backend": backend, "device": device, "jax": jax.__version__, "rows": rows}, f, indent=1)
-    print(f"wrote {path}")
-
+    report("ppo", rows, args.out)
 
 if __name__ == "__main__":
     main()

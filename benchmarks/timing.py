@@ -26,3 +26,33 @@ def time_population(pop, family, updates: int, repeats: int, seed: int = 0) -> d
         jax.block_until_ready(state)
         times.append(time.perf_counter() - t0)
     return {"compile_s": compile_s, "seconds_per_call": statistics.median(times), "times_s": times}
+
+
+# (header, row key, format) of the columns every benchmark prints.
+COLUMNS = [("size", "size", "{:>6}"), ("N", "n_tasks", "{:>4}"), ("eps/task", "episodes_per_task", "{:>8}"),
+           ("compile s", "compile_s", "{:>9.2f}"), ("ms/update", "ms_per_update", "{:>10.2f}"),
+           ("env-steps/s", "env_steps_per_s", "{:>12.3g}")]
+
+
+def report(name: str, rows: list[dict], out: str, extra_columns=()) -> None:
+    """Print the table of `rows` (extra (header, key, format) columns after N) and write
+    `out/<name>_<backend>.json` with the backend, device and jax version."""
+    import json
+    import os
+    import platform
+    import re
+
+    backend, device = jax.default_backend(), jax.devices()[0].device_kind
+    columns = COLUMNS[:2] + list(extra_columns) + COLUMNS[2:]
+    print(f"backend={backend} device={device} jax={jax.__version__}")
+    width = lambda fmt: int(re.search(r">(\d+)", fmt).group(1))
+    print(" ".join(header.rjust(width(fmt)) for header, _, fmt in columns))
+    for r in rows:
+        r = {**r, "ms_per_update": 1e3 * r["seconds_per_update"]}
+        print(" ".join(fmt.format(r[key]) for _, key, fmt in columns))
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, f"{name}_{backend}.json")
+    with open(path, "w") as f:
+        json.dump({"backend": backend, "device": device, "jax": jax.__version__, "host": platform.node(),
+                   "cpu_count": os.cpu_count(), "rows": rows}, f, indent=1)
+    print(f"wrote {path}")

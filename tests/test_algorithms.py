@@ -7,13 +7,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gensp_jax import PolicyConfig, make_population, scalar_linear, vmap_trainer
+from gensp_jax import PolicyConfig, scalar_linear, vmap_trainer
 from gensp_jax import evaluate as ev
 from gensp_jax.oracles import lqr
 from gensp_jax.policies.distributions import Categorical, Gaussian
 from gensp_jax.tasks.bandit import bandit as make_bandit
 from gensp_jax.train import bc
-from gensp_jax.train.base import policy_state
 from gensp_jax.train.ppo import PPOConfig, compute_gae, make_ppo, normalize_advantages, ppo_loss
 
 
