@@ -153,8 +153,6 @@ def _family(values: Mapping) -> tuple[str, dict]:
         if key not in params:
             raise ConfigError(f"family.{key}", f"unknown key for {name}; allowed: {', '.join(params)}")
         values[key] = _check_type(f"family.{key}", v, params[key].default)
-        if isinstance(values[key], tuple):
-            values[key] = list(values[key])
     for key in ("n_tasks", "horizon"):
         if key in values:
             _positive_int(f"family.{key}", values[key])

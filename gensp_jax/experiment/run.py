@@ -292,6 +292,9 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     t0 = time.perf_counter()
     if resuming and ckpt.latest_step() is not None:
         state, step = ckpt.restore(exp.abstract_state(), config)
+        if step % cfg.run.chunk_updates:
+            raise ConfigError("run.chunk_updates", f"{cfg.run.chunk_updates} does not divide the checkpointed "
+                              f"update {step}; resume with the chunk size the run was started with")
         log(f"resuming {run_dir} from update {step}")
     else:
         state, step = jax.jit(exp.trainer.init)(jax.random.PRNGKey(cfg.seed), family), 0
