@@ -118,5 +118,5 @@ def oracle_expert(spec, family: TaskFamily):
     if hasattr(spec.env, "optimal_action"):
         best = jax.vmap(spec.env.optimal_action)(family.params)
         return (lambda a, obs, tid, desc, t: a), best, "optimal_action"
-    raise ValueError(f"trainer.demos_per_task: {spec.name} has no exact expert; give a dataset "
-                     "(trainer.dataset) recorded from a trained specialist")
+    raise ValueError(f"trainer.expert_run: {spec.name} has no exact expert; name a finished run whose "
+                     "trained specialists record the demonstrations (or give trainer.dataset)")

@@ -128,7 +128,8 @@ def test_eval_restores_same_numbers(finished_run):
      "trainer.lr_schedule=constant"],
     ["trainer=ppo", "trainer.minibatches=2"],
     ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=state_dependent", "trainer.tanh=true",
-     "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead"],
+     "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead", "policy.linear_skip=true"],
+    ["experiment=seed_lab_ppo", "trainer.minibatches=2"],
     ["trainer=bc", "trainer.demos_per_task=[1,2,3,4,5]"],
     ["trainer=bc_rl", "trainer.minibatches=2", "trainer.demos_per_task=2", "trainer.bc_pretrain_updates=2"],
     ["experiment=bandit", "trainer.minibatches=1"],
@@ -139,6 +140,40 @@ def test_every_config_runs(overrides, tmp_path, cache_dir):
     for pop in ("generalist", "specialists"):
         assert jnp.isfinite(report["populations"][pop]["mean"])
     assert report["timing"]["n_train_compiles"] == 1
+
+
+def test_bc_from_trained_specialists(finished_run, tmp_path, cache_dir):
+    """trainer.expert_run: the demonstrations are the finished run's specialists playing their
+    own tasks, so every recorded action is that specialist's deterministic action on its obs."""
+    import numpy as np
+
+    from gensp_jax.experiment.run import restore_run
+    from gensp_jax.train.bc import load_demos
+
+    expert_dir, _ = finished_run
+    run_dir = str(tmp_path / "bc")
+    report = run_inprocess(TINY + ["trainer=bc", "trainer.demos_per_task=2", f"trainer.expert_run={expert_dir}"],
+                           run_dir, cache_dir)
+    demos, meta = load_demos(os.path.join(run_dir, "demos.npz"))
+    assert meta["expert"].startswith("specialists of") and report["budget"]["demos_per_task"] == [2] * 5
+    exp, state, _, _ = restore_run(expert_dir)
+    for i in range(5):
+        one = jax.tree.map(lambda p: p[i], state.specialists)
+        want = exp.specialist.act(one, demos.obs[i],
+                                  np.zeros(demos.obs.shape[1], np.int32), exp.train_family.descriptor[i])
+        np.testing.assert_allclose(demos.action[i], want, rtol=1e-5, atol=1e-6)
+
+
+def test_bc_expert_run_must_match_the_family(finished_run, tmp_path, capsys, monkeypatch):
+    expert_dir, _ = finished_run
+    run_dir = str(tmp_path / "bc")
+    args = TINY + ["trainer=bc", "family.n_tasks=3", f"trainer.expert_run={expert_dir}", f"run_dir={run_dir}"]
+    monkeypatch.setattr(sys, "argv", ["gensp-train"] + args)
+    with pytest.raises(SystemExit) as e:
+        cli.train_main()
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: trainer.expert_run:") and "N=5" in err[0]
 
 
 def test_config_groups_cover_all_files():

@@ -194,3 +194,39 @@ def test_unknown_context_or_head_raises():
         _init(_net("bogus", "concat"))
     with pytest.raises(ValueError, match="policy.head"):
         _init(_net("none", "bogus"))
+
+
+@pytest.mark.parametrize("context", ["none", "descriptor"])
+def test_linear_skip_is_a_context_dependent_gain(context):
+    """skip_dim: out[:, :skip_dim] = head(...) + obs @ (W_0 + D z_c), the other outputs (e.g.
+    state-dependent log-stds) untouched; W_0 = D = 0 at init, so it starts as the plain net."""
+    kw = dict(act_dim=ACT + 1, n_tasks=N_TASKS, encoder=(6,), context=context, context_dim=4,
+              context_hidden=(5,), head="concat", head_hidden=(7,))
+    plain, skip = PolicyNet(**kw), PolicyNet(**kw, skip_dim=ACT)
+    obs, tid, desc = _inputs((BATCH,))
+    without_skip = lambda p: {"params": {k: v for k, v in p["params"].items() if not k.startswith("skip")}}
+    params = _init(skip)
+    np.testing.assert_array_equal(_apply(skip, params, obs, tid, desc),
+                                  _apply(plain, without_skip(params), obs, tid, desc))
+    params = _jitter(params)
+    p = params["params"]
+    base = _apply(plain, without_skip(params), obs, tid, desc)
+    out, inter = jax.jit(lambda *a: skip.apply(params, *a, capture_intermediates=True))(obs, tid, desc)
+    z = np.asarray(inter["intermediates"]["context"]["__call__"][0], np.float64)    # [B, dim z]
+    w = np.asarray(p["skip_w"], np.float64)[None] + (
+        (z @ np.asarray(p["skip_gain"]["kernel"], np.float64)).reshape(BATCH, OBS, ACT)
+        if context != "none" else 0.0)
+    assert ("skip_gain" in p) == (context != "none")
+    # the two nets compile to different programs: equal up to float32 rounding (a few ulps)
+    np.testing.assert_allclose(np.asarray(out)[:, ACT:], base[:, ACT:], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out)[:, :ACT] - base[:, :ACT], np.einsum("bo,boa->ba", obs, w),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_linear_skip_build():
+    """PolicyConfig(linear_skip=True) feeds the action outputs; a critic build has no skip."""
+    cfg = PolicyConfig(context="descriptor", linear_skip=True)
+    assert cfg.build(ACT, N_TASKS).skip_dim == ACT
+    assert cfg.build(2 * ACT, N_TASKS, skip_dim=ACT).skip_dim == ACT
+    assert cfg.build(1, N_TASKS, critic=True).skip_dim == 0
+    assert PolicyConfig().build(ACT, N_TASKS).skip_dim == 0

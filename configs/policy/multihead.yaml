@@ -7,3 +7,4 @@ head: multihead
 head_hidden: []
 activation: tanh
 head_penalty: 1.0e-4
+linear_skip: false             # linear feedback path obs @ W(context) into the action

@@ -10,4 +10,5 @@ init_log_std: -1.0
 demos_per_task: 64          # an int, or one int per task (data-limited tasks)
 data_seed: 0
 dataset: null               # a demos.npz (gensp_jax.demos v1) to load instead of generating
+expert_run: null            # or record them from the trained specialists of a finished run dir
 max_consecutive_nonfinite: 10

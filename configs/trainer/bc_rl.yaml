@@ -27,6 +27,7 @@ max_consecutive_nonfinite: 10
 demos_per_task: 64
 data_seed: 0
 dataset: null
+expert_run: null              # a finished run dir whose trained specialists record the demos
 bc_batch_size: 1024
 alpha_start: 1.0              # L = L_BC + alpha L_RL, alpha linear from start to end
 alpha_end: 1.0

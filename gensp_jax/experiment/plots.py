@@ -1,8 +1,16 @@
-"""PNG plots of a run: learning curves against the oracle, per-task returns side by side."""
+"""PNG plots of a run: learning curves against the oracle, per-task returns side by side.
+
+`PlotWorker` renders them in a child process started when the run starts, so that importing
+matplotlib overlaps the run's own start-up and compile instead of adding to its wall time. The
+child runs this file as a script (`python plots.py`), importing only numpy and matplotlib.
+"""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 
@@ -64,3 +72,50 @@ def per_task_returns(path: str, report: dict) -> None:
 def write_all(run_dir: str, report: dict, metrics: list[dict]) -> None:
     learning_curves(os.path.join(run_dir, "learning_curves.png"), report, metrics)
     per_task_returns(os.path.join(run_dir, f"per_task_{report['split']}.png"), report)
+
+
+class PlotWorker:
+    """`start()` spawns the child (it imports matplotlib, then waits on stdin); `submit(run_dir,
+    report, metrics)` hands it the data and waits until the PNGs are written, raising
+    `RuntimeError` with the child's stderr if it failed; `close()` stops an unused child."""
+
+    def __init__(self):
+        self.proc = None
+
+    def start(self) -> "PlotWorker":
+        """The child exits by itself when the parent dies (its stdin closes)."""
+        env = {**os.environ, "MPLBACKEND": "Agg"}
+        self.proc = subprocess.Popen([sys.executable, os.path.abspath(__file__)], stdin=subprocess.PIPE,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                                     start_new_session=True)  # the terminal's Ctrl-C is the parent's to handle
+        return self
+
+    def submit(self, run_dir: str, report: dict, metrics: list[dict]) -> None:
+        if self.proc is None:
+            return write_all(run_dir, report, metrics)
+        message = json.dumps({"run_dir": run_dir, "report": report, "metrics": metrics}).encode()
+        try:
+            _, err = self.proc.communicate(message)
+        except BrokenPipeError:
+            _, err = self.proc.communicate()
+        proc, self.proc = self.proc, None
+        if proc.returncode:
+            raise RuntimeError(f"plotting failed: {err.decode(errors='replace').strip().splitlines()[-1:]}")
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.proc.communicate(b"")  # empty input: the child exits without plotting
+            self.proc = None
+
+
+def _serve() -> None:
+    """The child's side of `PlotWorker`: one JSON message on stdin, or none."""
+    _plt()
+    data = sys.stdin.buffer.read()
+    if data:
+        msg = json.loads(data)
+        write_all(msg["run_dir"], msg["report"], msg["metrics"])
+
+
+if __name__ == "__main__":
+    _serve()

@@ -77,8 +77,11 @@ def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
             demos, meta = bc.load_demos(t.dataset, spec.train.n_tasks)
         else:
             counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks)
-            policy_fn, params, expert = ev.oracle_expert(spec, spec.train)
-            obs, actions = bc.record_expert(spec.env, policy_fn, params, spec.train, max(counts),
+            if t.expert_run:
+                policy_fn, params, expert, record_family = specialist_expert(t.expert_run, spec)
+            else:
+                (policy_fn, params, expert), record_family = ev.oracle_expert(spec, spec.train), spec.train
+            obs, actions = bc.record_expert(spec.env, policy_fn, params, record_family, max(counts),
                                             jax.random.PRNGKey(t.data_seed))
             demos = bc.demos_from_episodes(obs, actions, counts)
             meta = {"family": spec.name, "n_tasks": spec.train.n_tasks, "obs_dim": spec.env.obs_dim,
@@ -88,6 +91,26 @@ def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
         field, _, message = str(e).partition(": ")
         raise ConfigError(field if message else "trainer.dataset", message or str(e)) from None
     return spec.train.replace(data=demos), meta
+
+
+def specialist_expert(run_dir: str, spec: FamilySpec):
+    """(policy_fn, stacked specialist states `[N]`, expert name, family to record on) from the
+    latest checkpoint of a finished run on the same training tasks: the expert of families
+    without an exact one. Specialists see task id 0 (their context is none)."""
+    try:
+        exp, state, step, _ = restore_run(run_dir)
+    except ConfigError as e:
+        raise ValueError(f"trainer.expert_run: {str(e).partition(': ')[2]}") from None
+    theirs, ours = exp.spec.train, spec.train
+    same = (exp.spec.name == spec.name and theirs.n_tasks == ours.n_tasks and all(
+        np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(theirs.params),
+                                                                   jax.tree.leaves(ours.params))))
+    if not same:
+        raise ValueError(f"trainer.expert_run: {run_dir} trained {exp.spec.name} with N={theirs.n_tasks} on "
+                         f"other task parameters; it must be a run on this family's training tasks")
+    family = ours.replace(task_ids=jnp.zeros_like(ours.task_ids))
+    return (ev.trainer_policy_fn(exp.specialist.act), policy_state(state.specialists),
+            f"specialists of {os.path.abspath(run_dir)} (update {step})", family)
 
 
 def build(cfg: ExperimentConfig) -> Experiment:
@@ -118,13 +141,10 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     env = exp.spec.env
-    spec_states = jax.tree.map(lambda p: p[family.task_ids], policy_state(state.specialists))
-    spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
-
     linear = is_linear(exp.spec)
     G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(_eval_jit(
         exp.generalist.act, exp.specialist.act, exp.spec.env, exp.spec.name, exp.spec.train, family,
-        policy_state(state.generalist), spec_states, spec_family, key, episodes, linear))
+        policy_state(state.generalist), policy_state(state.specialists), key, episodes, linear))
     labels = list(range(family.n_tasks))
     w = np.asarray(family.weights, np.float64)
     if linear:
@@ -158,10 +178,13 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
     return report
 
 
-@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 10, 11))
-def _eval_jit(gen_act, spec_act, env, name, train, family, gen_state, spec_states, spec_family,
-              key, episodes, linear):
-    """All evaluation rollouts (common random numbers) and exact oracle values in one program."""
+@functools.partial(jax.jit, static_argnums=(0, 1, 2, 3, 9, 10))
+def _eval_jit(gen_act, spec_act, env, name, train, family, gen_state, specialists, key, episodes, linear):
+    """All evaluation rollouts (common random numbers) and exact oracle values in one program.
+    Task i is played by specialist `family.task_ids[i]` (the nearest training task on held-out
+    splits), which sees task id 0: its context is none."""
+    spec_states = jax.tree.map(lambda p: p[family.task_ids], specialists)
+    spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
     G_gen = ev.task_returns(env, ev.trainer_policy_fn(gen_act), gen_state, family, key,
                             episodes, per_task_params=False)
     G_spec = ev.task_returns(env, ev.trainer_policy_fn(spec_act), spec_states, spec_family,
@@ -278,8 +301,16 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     t_start = time.perf_counter()
     run_dir = cfg.run_dir
     enable_compilation_cache(cfg.run.compilation_cache)
+    from gensp_jax.experiment.plots import PlotWorker
+
+    with contextlib.closing(PlotWorker().start() if cfg.run.plots else PlotWorker()) as plotter:
+        return _train(cfg, config, log, t_start, plotter)
+
+
+def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) -> dict:
     from gensp_jax.experiment.checkpoint import Checkpointer
 
+    run_dir = cfg.run_dir
     exp = build(cfg)  # config errors the schema cannot see surface here, before any file is written
     resuming = check_resumable(run_dir, config)
     family = exp.train_family
@@ -304,14 +335,14 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     chunk = jax.jit(make_chunk(exp.trainer, cfg.run.chunk_updates), donate_argnums=0)
     chunk = chunk.lower(state, family).compile()  # the run's one training compile
     compile_s = time.perf_counter() - t0
-    report = _loop(exp, state, step, chunk, ckpt, config, log)
+    report = _loop(exp, state, step, chunk, ckpt, config, log, plotter)
     report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start)
     if report["status"] == "finished":
         _write_report(run_dir, "report.json", report)
     return report
 
 
-def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log) -> dict:
+def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, plotter) -> dict:
     cfg, family = exp.cfg, exp.train_family
     n_chunks = cfg.trainer.updates // cfg.run.chunk_updates
     done_chunks = step // cfg.run.chunk_updates
@@ -360,8 +391,7 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log) -> 
     report = evaluate_populations(exp, state, "train")
     report.update(status=status, step=step, budget=budget, trainer=cfg.trainer_name, timing=timing)
     if cfg.run.plots:
-        from gensp_jax.experiment import plots
-        plots.write_all(cfg.run_dir, report, read_metrics(cfg.run_dir))
+        plotter.submit(cfg.run_dir, report, read_metrics(cfg.run_dir))
     return report
 
 

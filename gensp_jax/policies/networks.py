@@ -74,6 +74,13 @@ class PolicyNet(nn.Module):
     on the shared features (penalized by Omega(w_i) = ||w_i||^2, see `head_penalty`), z_c
     concatenated to the features when a context is set; `film` modulates the features with a
     scale and shift predicted from z_c, then an MLP.
+
+    `skip_dim > 0` adds a linear feedback path to the action, `out[..., :skip_dim] += obs @ W(z_c)` with
+    `W(z_c) = W_0 + D(z_c)` (`[obs_dim, skip_dim]`, `D` linear in z_c, both initialized at 0): a
+    context-dependent gain that no saturating activation can flatten. Linear-Gaussian tasks
+    have linear optimal laws u = -K_i x whose gains differ by task, so with it the net represents
+    every task's optimum exactly; on others it is a residual linear policy under the MLP. It
+    feeds the action (Gaussian means, logits), not log-stds nor a value head.
     """
 
     act_dim: int
@@ -87,6 +94,7 @@ class PolicyNet(nn.Module):
     activation: str = "tanh"
     value_head: bool = False
     out_scale: float = 1.0   # variance scale of the last layer's init (PPO's actors start small)
+    skip_dim: int = 0        # linear skip into the first `skip_dim` outputs (0: none)
 
     @nn.compact
     def __call__(self, obs, task_id, descriptor):
@@ -94,9 +102,23 @@ class PolicyNet(nn.Module):
         z = ContextEncoder(self.context, self.n_tasks, self.context_dim, tuple(self.context_hidden),
                            self.activation, name="context")(task_id, descriptor)
         out = self._head("", feats, z, task_id, self.act_dim)
+        if self.skip_dim:
+            skip = self._skip(obs, z)
+            out = out + jnp.pad(skip, [(0, 0)] * (skip.ndim - 1) + [(0, self.act_dim - self.skip_dim)])
         if self.value_head:
             return out, self._head("value_", feats, z, task_id, 1)[..., 0]
         return out
+
+    def _skip(self, obs, z):
+        """`obs @ (W_0 + D(z))`: `[..., obs_dim] -> [..., skip_dim]`."""
+        obs_dim, out_dim = obs.shape[-1], self.skip_dim
+        w0 = self.param("skip_w", nn.initializers.zeros, (obs_dim, out_dim))
+        w = jnp.broadcast_to(w0, z.shape[:-1] + (obs_dim, out_dim))
+        if z.shape[-1]:
+            dw = nn.Dense(obs_dim * out_dim, kernel_init=nn.initializers.zeros, use_bias=False,
+                          name="skip_gain")(z)
+            w = w + dw.reshape(z.shape[:-1] + (obs_dim, out_dim))
+        return jnp.einsum("...o,...oa->...a", obs, w)
 
     def _scale(self, prefix):
         return 1.0 if prefix else self.out_scale
@@ -145,13 +167,18 @@ class PolicyConfig:
     head_hidden: tuple[int, ...] = (32,)
     activation: str = "tanh"
     head_penalty: float = 0.0
+    linear_skip: bool = False
 
     def build(self, act_dim: int, n_tasks: int, specialist: bool = False,
-              value_head: bool = False, out_scale: float = 1.0) -> PolicyNet:
-        """The generalist's net, or (specialist=True) the same net with context none, one task."""
+              value_head: bool = False, out_scale: float = 1.0, critic: bool = False,
+              skip_dim: int | None = None) -> PolicyNet:
+        """The generalist's net, or (specialist=True) the same net with context none, one task.
+        With `linear_skip`, the skip feeds the first `skip_dim` outputs (default all `act_dim`);
+        `critic=True` builds a value net of the same architecture (no skip)."""
         return PolicyNet(
             act_dim=act_dim, n_tasks=1 if specialist else n_tasks, encoder=self.encoder,
             context="none" if specialist else self.context, context_dim=self.context_dim,
             context_hidden=self.context_hidden, head=self.head, head_hidden=self.head_hidden,
             activation=self.activation, value_head=value_head, out_scale=out_scale,
+            skip_dim=0 if critic or not self.linear_skip else (act_dim if skip_dim is None else skip_dim),
         )

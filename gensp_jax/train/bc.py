@@ -53,6 +53,7 @@ class BCConfig:
     demos_per_task: object = 64       # an int, or a list of N ints (data-limited tasks)
     data_seed: int = 0
     dataset: object = None            # a demos .npz to load instead of generating
+    expert_run: object = None         # a finished run dir: its trained specialists are the expert
     max_consecutive_nonfinite: int = 10
 
 
@@ -64,6 +65,7 @@ class BCRLConfig(PPOConfig):
     demos_per_task: object = 64
     data_seed: int = 0
     dataset: object = None
+    expert_run: object = None
     bc_batch_size: int = 1024
     alpha_start: float = 1.0
     alpha_end: float = 1.0

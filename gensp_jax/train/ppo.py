@@ -186,8 +186,9 @@ def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool
     dist = distribution_for(env, cfg)
     n_actions = getattr(env, "n_actions", None)
     width = n_actions or (2 * env.act_dim if cfg.log_std == "state_dependent" else env.act_dim)
-    actor = policy.build(width, n_tasks, specialist, value_head=cfg.share_encoder, out_scale=0.01)
-    critic = None if cfg.share_encoder else policy.build(1, n_tasks, specialist)
+    actor = policy.build(width, n_tasks, specialist, value_head=cfg.share_encoder, out_scale=0.01,
+                         skip_dim=n_actions or env.act_dim)
+    critic = None if cfg.share_encoder else policy.build(1, n_tasks, specialist, critic=True)
     learn_std = isinstance(dist, Gaussian) and cfg.log_std == "state_independent"
     timed = cfg.critic_time and critic is not None
 
