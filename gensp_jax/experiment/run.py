@@ -4,12 +4,14 @@ report. This module and the CLI are the only places with side effects (files, si
 from __future__ import annotations
 
 import contextlib
-import functools
 import dataclasses
+import functools
 import json
 import os
 import signal
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -133,18 +135,34 @@ def split_family(exp: Experiment, split: str) -> TaskFamily:
     return exp.spec.train if split == "train" else exp.spec.heldout
 
 
+def evaluation_program(exp: Experiment, state, split: str = "train", episodes: int | None = None):
+    """The evaluation rollouts of `split` (all policies, common random numbers, exact oracle
+    values) compiled ahead of time for states shaped like `state` (arrays or ShapeDtypeStructs):
+    `program(gen_state, specialists_state, key) -> (G_gen, G_spec, G_opt, J_opt, baselines)`.
+    The host loop compiles it in a thread while training runs."""
+    family = split_family(exp, split)
+    episodes = exp.cfg.eval.episodes if episodes is None else episodes
+    spec = exp.spec
+    key = jax.eval_shape(jax.random.PRNGKey, 0)
+    compiled = _eval_jit.lower(exp.generalist.act, exp.specialist.act, spec.env, spec.name, spec.train, family,
+                               policy_state(state.generalist), policy_state(state.specialists), key,
+                               episodes, is_linear(spec)).compile()
+    return lambda gen_state, spec_states, key: compiled(spec.train, family, gen_state, spec_states, key)
+
+
 def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "train",
-                         episodes: int | None = None, seed: int | None = None) -> dict:
+                         episodes: int | None = None, seed: int | None = None, program=None) -> dict:
     """The report's evaluation part for `split`: oracle, both populations, decomposition,
-    baselines. Specialists play held-out tasks with the nearest training task's specialist."""
+    baselines. Specialists play held-out tasks with the nearest training task's specialist.
+    `program`: this split's `evaluation_program` if already compiled."""
     family = split_family(exp, split)
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     env = exp.spec.env
     linear = is_linear(exp.spec)
-    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(_eval_jit(
-        exp.generalist.act, exp.specialist.act, exp.spec.env, exp.spec.name, exp.spec.train, family,
-        policy_state(state.generalist), policy_state(state.specialists), key, episodes, linear))
+    program = program or evaluation_program(exp, state, split, episodes)
+    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(
+        program(policy_state(state.generalist), policy_state(state.specialists), key))
     labels = list(range(family.n_tasks))
     w = np.asarray(family.weights, np.float64)
     if linear:
@@ -221,11 +239,13 @@ class StopRequested:
 
 @contextlib.contextmanager
 def count_compiles():
-    """Counts XLA backend compiles inside the block: `with count_compiles() as n: ...; n[0]`."""
+    """Counts this thread's XLA backend compiles inside the block: `with count_compiles() as n:
+    ...; n[0]`."""
     counter = [0]
+    thread = threading.get_ident()  # compiles of this thread only (evaluation compiles in its own)
 
     def listener(event, duration, **kwargs):
-        if event == COMPILE_EVENT:
+        if event == COMPILE_EVENT and threading.get_ident() == thread:
             counter[0] += 1
 
     jax.monitoring.register_event_duration_secs_listener(listener)
@@ -335,14 +355,17 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
     chunk = jax.jit(make_chunk(exp.trainer, cfg.run.chunk_updates), donate_argnums=0)
     chunk = chunk.lower(state, family).compile()  # the run's one training compile
     compile_s = time.perf_counter() - t0
-    report = _loop(exp, state, step, chunk, ckpt, config, log, plotter)
+    shapes = jax.eval_shape(lambda s: s, state)  # before the loop donates the state's buffers
+    with ThreadPoolExecutor(1) as pool:  # the evaluation compiles while training runs
+        program = pool.submit(evaluation_program, exp, shapes, "train")
+        report = _loop(exp, state, step, chunk, ckpt, config, log, plotter, program)
     report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start)
     if report["status"] == "finished":
         _write_report(run_dir, "report.json", report)
     return report
 
 
-def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, plotter) -> dict:
+def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, plotter, program) -> dict:
     cfg, family = exp.cfg, exp.train_family
     n_chunks = cfg.trainer.updates // cfg.run.chunk_updates
     done_chunks = step // cfg.run.chunk_updates
@@ -388,7 +411,7 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, plo
               "n_train_compiles": 1 + n_compiles[0]}
     if status == "interrupted":
         return {"status": status, "signal": stop.signum, "step": step, "timing": timing}
-    report = evaluate_populations(exp, state, "train")
+    report = evaluate_populations(exp, state, "train", program=program.result())
     report.update(status=status, step=step, budget=budget, trainer=cfg.trainer_name, timing=timing)
     if cfg.run.plots:
         plotter.submit(cfg.run_dir, report, read_metrics(cfg.run_dir))
