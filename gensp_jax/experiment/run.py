@@ -110,21 +110,35 @@ def split_family(exp: Experiment, split: str) -> TaskFamily:
     return exp.spec.train if split == "train" else exp.spec.heldout
 
 
+def population_returns(exp: Experiment, state: PopulationState, split: str = "train",
+                       episodes: int | None = None, seed: int | None = None) -> dict:
+    """Raw evaluation returns on `split`, common random numbers for every policy: `generalist`,
+    `specialists` `[N, E]` (held-out tasks: the nearest training task's specialist) and, on
+    linear families, the Riccati policy's `optimal` `[N, E]` on the same episodes, the exact
+    `oracle_J` `[N]` and the classical `baselines` (name -> `[N]`); None elsewhere."""
+    family = split_family(exp, split)
+    episodes = exp.cfg.eval.episodes if episodes is None else episodes
+    key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
+    spec_states = jax.tree.map(lambda p: p[family.task_ids], policy_state(state.specialists))
+    spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
+    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(_eval_jit(
+        exp.generalist.act, exp.specialist.act, exp.spec.env, exp.spec.name, exp.spec.train, family,
+        policy_state(state.generalist), spec_states, spec_family, key, episodes, is_linear(exp.spec)))
+    return {"generalist": G_gen, "specialists": G_spec, "optimal": G_opt, "oracle_J": J_opt,
+            "baselines": baselines}
+
+
 def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "train",
                          episodes: int | None = None, seed: int | None = None) -> dict:
     """The report's evaluation part for `split`: oracle, both populations, decomposition,
     baselines. Specialists play held-out tasks with the nearest training task's specialist."""
     family = split_family(exp, split)
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
-    key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     env = exp.spec.env
-    spec_states = jax.tree.map(lambda p: p[family.task_ids], policy_state(state.specialists))
-    spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
-
     linear = is_linear(exp.spec)
-    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(_eval_jit(
-        exp.generalist.act, exp.specialist.act, exp.spec.env, exp.spec.name, exp.spec.train, family,
-        policy_state(state.generalist), spec_states, spec_family, key, episodes, linear))
+    G = population_returns(exp, state, split, episodes, seed)
+    G_gen, G_spec, G_opt, J_opt, baselines = (G[k] for k in ("generalist", "specialists", "optimal",
+                                                             "oracle_J", "baselines"))
     labels = list(range(family.n_tasks))
     w = np.asarray(family.weights, np.float64)
     if linear:

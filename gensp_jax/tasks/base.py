@@ -93,17 +93,22 @@ class TaskFamily:
         )
 
 
-def normalize_descriptor(raw, reference) -> np.ndarray:
-    """Standardize `raw [M, C]` with the mean/std of the training tasks' `reference [N, C]`.
-
-    A constant column (or N = 1) keeps scale 1 so the descriptor stays finite. Host-side numpy:
-    families are built once, before anything is compiled.
-    """
-    raw, reference = np.asarray(raw, np.float64), np.asarray(reference, np.float64)
-    loc = reference.mean(axis=0)
+def descriptor_scaling(reference) -> tuple[np.ndarray, np.ndarray]:
+    """(loc `[C]`, scale `[C]`) float64 that `normalize_descriptor` standardizes with: the mean
+    and std of the training tasks' raw descriptors `reference [N, C]`, scale 1 for a constant
+    column (or N = 1). Deployment applies the same map to a robot's raw descriptor."""
+    reference = np.asarray(reference, np.float64)
     scale = reference.std(axis=0)
-    scale = np.where(scale > 1e-8, scale, 1.0)
-    return ((raw - loc) / scale).astype(np.float32)
+    return reference.mean(axis=0), np.where(scale > 1e-8, scale, 1.0)
+
+
+def normalize_descriptor(raw, reference) -> np.ndarray:
+    """Standardize `raw [M, C]` with the mean/std of the training tasks' `reference [N, C]`
+    (`descriptor_scaling`), so the descriptor stays finite. Host-side numpy: families are built
+    once, before anything is compiled.
+    """
+    loc, scale = descriptor_scaling(reference)
+    return ((np.asarray(raw, np.float64) - loc) / scale).astype(np.float32)
 
 
 def nearest_task(raw, reference) -> np.ndarray:
