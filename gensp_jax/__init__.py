@@ -9,8 +9,11 @@ Public API (shapes in each docstring):
 - oracles: `lqr` (Riccati, exact linear-policy returns, DARE, series gain), `linear_baselines`,
   `oracle_returns`.
 - evaluation: `task_returns`, `per_task_estimates`, `summarize`, `decomposition`.
+- deployment (`gensp_jax.deploy`): `TaskPolicy` (`act(state [obs_dim] or [B, obs_dim], Context)`),
+  `Context`, `RouterConfig`, `route`, `export_policy` (ONNX / StableHLO with parity checks).
 """
 
+from gensp_jax.deploy import Context, RouterConfig, TaskPolicy, export_policy, route
 from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
 from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
 from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
@@ -24,5 +27,6 @@ __all__ = [
     "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
     "make_population", "vmap_trainer", "Trainer", "TrainState", "DiffRolloutConfig",
     "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",
-    "per_task_estimates", "summarize", "task_returns",
+    "per_task_estimates", "summarize", "task_returns", "Context", "RouterConfig", "TaskPolicy",
+    "export_policy", "route",
 ]

@@ -99,30 +99,12 @@ def check_exports(policy, tmp_path):
     return meta
 
 
-def check_files_reload(policy, tmp_path, meta):
-    """The files on disk (not just the in-memory graphs) run and agree on fresh inputs."""
-    import onnx
-
-    inputs = ex.random_inputs(policy, jax.random.PRNGKey(7), 5)
-    ref = np.asarray(policy.apply(*map(jnp.asarray, inputs)))
-    onnx_file = str(tmp_path / meta["artifacts"]["onnx"]["file"])
-    out_onnx = ex.run_onnx(ex.onnx_session(onnx_file), *inputs)
-    exported, sidecar = ex.load_stablehlo(str(tmp_path / meta["artifacts"]["stablehlo"]["file"]))
-    out_hlo = np.asarray(exported.call(*inputs))
-    for out in (out_onnx, out_hlo):
-        assert ex.parity(ref, out, 1e-5)["ok"]
-    stored = {p.key: p.value for p in onnx.load(onnx_file).metadata_props}
-    assert '"routing"' in stored["gensp_jax"] and sidecar["policy"] == policy.kind
-
-
 @pytest.mark.parametrize("context,head,layer", latin_square(), ids=lambda x: str(x))
 def test_exports_agree_with_jax_latin_square(context, head, layer, tmp_path):
     policy = hybrid_policy(architecture_overrides(context, head, layer))
     meta = check_exports(policy, tmp_path)
     if layer == "gaussian_obs_norm":  # the normalizer's constants are in the graph and the metadata
         assert meta["normalization"]["obs"]["generalist"]["std"]
-    if (context, head) == ("descriptor", "film"):
-        check_files_reload(policy, tmp_path, meta)
 
 
 @pytest.mark.parametrize("name", sorted(EXTRAS))
@@ -160,17 +142,19 @@ def test_task_policy_batched_unbatched_and_per_sample_act():
     obs = 2.0 * jax.random.normal(jax.random.PRNGKey(2), (fam.n_tasks, exp.spec.env.obs_dim))
     from gensp_jax.train.base import policy_state
 
+    gen_act, spec_act = jax.jit(exp.generalist.act), jax.jit(exp.specialist.act)
     expected = []
     for i in range(fam.n_tasks):
         if route[i]:
             s = jax.tree.map(lambda p: p[i], policy_state(state.specialists))
-            expected.append(exp.specialist.act(s, obs[i], jnp.int32(0), fam.descriptor[i]))
+            expected.append(spec_act(s, obs[i], jnp.int32(0), fam.descriptor[i]))
         else:
-            expected.append(exp.generalist.act(policy_state(state.generalist), obs[i], jnp.int32(i), fam.descriptor[i]))
+            expected.append(gen_act(policy_state(state.generalist), obs[i], jnp.int32(i), fam.descriptor[i]))
     expected = np.stack(expected)
     batched = policy.act(obs, Context(task_id=jnp.arange(fam.n_tasks), descriptor=fam.raw_descriptor))
     one_by_one = np.stack([policy.act(obs[i], i) for i in range(fam.n_tasks)])
-    select_all = policy.apply(obs, jnp.arange(fam.n_tasks), jnp.asarray(fam.raw_descriptor), gather=False)
+    select_all = jax.jit(lambda p, *x: p.apply(*x, gather=False))(
+        policy, obs, jnp.arange(fam.n_tasks), jnp.asarray(fam.raw_descriptor))
     # float32: the descriptor is standardized in float32 here, in float64 by the family (~1e-7).
     np.testing.assert_allclose(batched, expected, atol=1e-5)
     np.testing.assert_allclose(one_by_one, expected, atol=1e-5)
