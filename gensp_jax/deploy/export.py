@@ -173,7 +173,7 @@ def to_stablehlo(policy: TaskPolicy, platforms=DEFAULT_PLATFORMS):
 
 def load_stablehlo(path: str):
     """(`jax.export.Exported`, metadata) of a `.stablehlo` file and the JSON beside it; call it
-    as `exported.call(obs, task_id, descriptor)`."""
+    as `jax.jit(exported.call)(obs, task_id, descriptor)` (unjitted, every call re-traces)."""
     from jax import export
 
     with open(path, "rb") as f:
@@ -239,8 +239,8 @@ def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int 
         result = check("stablehlo", stablehlo_parity(blob, inputs, reference, tolerance))
         meta["artifacts"]["stablehlo"] = {"file": f"policy_{policy.kind}.stablehlo", "platforms": list(platforms),
                                           "jax": jax.__version__, "parity": result,
-                                          "load": "jax.export.deserialize(bytearray(open(f, 'rb').read()))"
-                                                  ".call(obs, task_id, descriptor)"}
+                                          "load": "jax.jit(jax.export.deserialize(bytearray(open(f, 'rb')"
+                                                  ".read())).call)(obs, task_id, descriptor)"}
         files["stablehlo"] = blob
     os.makedirs(out_dir, exist_ok=True)
     if "onnx" in files:
