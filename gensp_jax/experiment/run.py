@@ -150,6 +150,21 @@ def evaluation_program(exp: Experiment, state, split: str = "train", episodes: i
     return lambda gen_state, spec_states, key: compiled(spec.train, family, gen_state, spec_states, key)
 
 
+def population_returns(exp: Experiment, state: PopulationState, split: str = "train",
+                       episodes: int | None = None, seed: int | None = None, program=None) -> dict:
+    """Raw evaluation returns on `split`, common random numbers for every policy: `generalist`,
+    `specialists` `[N, E]` (held-out tasks: the nearest training task's specialist) and, on
+    linear families, the Riccati policy's `optimal` `[N, E]` on the same episodes, the exact
+    `oracle_J` `[N]` and the classical `baselines` (name -> `[N]`); None elsewhere.
+    `program`: this split's `evaluation_program` if already compiled."""
+    key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
+    program = program or evaluation_program(exp, state, split, episodes)
+    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(
+        program(policy_state(state.generalist), policy_state(state.specialists), key))
+    return {"generalist": G_gen, "specialists": G_spec, "optimal": G_opt, "oracle_J": J_opt,
+            "baselines": baselines}
+
+
 def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "train",
                          episodes: int | None = None, seed: int | None = None, program=None) -> dict:
     """The report's evaluation part for `split`: oracle, both populations, decomposition,
@@ -157,12 +172,11 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
     `program`: this split's `evaluation_program` if already compiled."""
     family = split_family(exp, split)
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
-    key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     env = exp.spec.env
     linear = is_linear(exp.spec)
-    program = program or evaluation_program(exp, state, split, episodes)
-    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(
-        program(policy_state(state.generalist), policy_state(state.specialists), key))
+    G = population_returns(exp, state, split, episodes, seed, program)
+    G_gen, G_spec, G_opt, J_opt, baselines = (G[k] for k in ("generalist", "specialists", "optimal",
+                                                             "oracle_J", "baselines"))
     labels = list(range(family.n_tasks))
     w = np.asarray(family.weights, np.float64)
     if linear:
