@@ -26,6 +26,16 @@ run:
   plots: true
   compilation_cache: ~/.cache/gensp_jax/xla   # null disables JAX's persistent compile cache
 
+mesh:                         # scale-out over devices (README: "Several devices and hosts")
+  devices: 1                  # 1 | k (the first k devices) | all (every visible device, every host's)
+  tasks: auto                 # devices on the specialists' task axis (a divisor of devices); auto:
+                              # gcd(n_tasks, devices). The rest split each specialist's episodes;
+                              # the generalist's episodes split over all devices.
+  distributed: false          # several hosts: call jax.distributed.initialize() first
+  coordinator_address: null   # host:port of process 0; null: auto-detected (SLURM, Cloud TPU, ...)
+  num_processes: null         # null: auto-detected
+  process_id: null            # null: auto-detected
+
 eval:
   episodes: 4096              # per task
   seed: 1234

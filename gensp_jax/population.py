@@ -24,19 +24,23 @@ class PopulationState:
     specialists: TrainState
 
 
-def vmap_trainer(trainer: Trainer) -> Trainer:
+def vmap_trainer(trainer: Trainer, spmd_axis_name: str | None = None) -> Trainer:
     """The specialists' trainer: `trainer` vmapped over keys `[N, 2]` and `family.singletons()`
-    (`act` stays the single-specialist policy: evaluation vmaps it itself)."""
-    return Trainer(init=jax.vmap(trainer.init), update=jax.vmap(trainer.update), act=trainer.act)
+    (`act` stays the single-specialist policy: evaluation vmaps it itself).
+    spmd_axis_name: the mesh axis the `[N]` axis is sharded over (`sharding.TASK_AXIS`), so the
+    sharding constraints inside the trainer keep it there."""
+    vmap = lambda f: jax.vmap(f, spmd_axis_name=spmd_axis_name)
+    return Trainer(init=vmap(trainer.init), update=vmap(trainer.update), act=trainer.act)
 
 
-def make_population(generalist: Trainer, specialist: Trainer) -> Trainer:
+def make_population(generalist: Trainer, specialist: Trainer, spmd_axis_name: str | None = None) -> Trainer:
     """One `Trainer` over a `PopulationState`: both populations advance one update per call.
 
     `init(key, family)` splits the key into the generalist's and N specialists' keys;
     `update(state, family)` returns metrics `{"generalist": {...}, "specialists": {... [N]}}`.
+    spmd_axis_name: see `vmap_trainer`.
     """
-    specialists = vmap_trainer(specialist)
+    specialists = vmap_trainer(specialist, spmd_axis_name)
 
     def init(key, family: TaskFamily) -> PopulationState:
         key_gen, key_spec = jax.random.split(key)

@@ -12,6 +12,7 @@ import inspect
 from typing import Any, Mapping
 
 from gensp_jax.policies.networks import ACTIVATIONS, CONTEXTS, HEADS, PolicyConfig
+from gensp_jax.sharding import MeshConfig, mesh_config
 from gensp_jax.tasks import FAMILIES
 from gensp_jax.train.bc import BCConfig, BCRLConfig
 from gensp_jax.train.diffrollout import SAMPLINGS, SCHEDULES, DiffRolloutConfig
@@ -88,6 +89,7 @@ class ExperimentConfig:
     budget: Budget
     run: RunConfig
     eval: EvalConfig
+    mesh: MeshConfig = MeshConfig()
 
 
 def _is_int(v) -> bool:
@@ -249,11 +251,13 @@ def validate(cfg: Mapping) -> ExperimentConfig:
         name=str(cfg.get("name", "experiment")), seed=seed, run_dir=run_dir, family=family,
         family_kwargs=family_kwargs, policy=_policy(cfg["policy"]), trainer_name=trainer_name,
         trainer=trainer, budget=_budget(cfg["budget"], n_tasks), run=run, eval=evaluation,
+        mesh=mesh_config(cfg.get("mesh") or {}),
     )
 
 
-# Keys whose change does not change the numbers a resumed run produces.
-RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra")
+# Keys whose change does not change the numbers a resumed run produces (a different mesh
+# changes them only to float rounding: the order of the cross-device sums).
+RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra", "mesh")
 
 
 def training_identity(cfg: Mapping) -> dict:

@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gensp_jax import evaluate as ev
+from gensp_jax import sharding
 from gensp_jax.experiment.config import ConfigError, ExperimentConfig, config_diff, training_identity
 from gensp_jax.oracles import is_linear, linear_baselines, oracle_returns
 from gensp_jax.population import PopulationState, make_chunk, make_population
@@ -38,29 +39,36 @@ class Experiment:
     specialist: Trainer   # one specialist; the population vmaps it
     trainer: Trainer      # both populations, one update per call
     demos_meta: dict | None = None
+    layout: sharding.Layout | None = None  # the device mesh and the state's shardings on it
 
     def abstract_state(self):
         return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(self.cfg.seed), self.train_family)
 
 
-def build_trainers(cfg: ExperimentConfig, spec: FamilySpec) -> tuple[Trainer, Trainer]:
-    """(generalist, one specialist) for the configured algorithm and budget."""
+def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
+                   layout: sharding.Layout | None = None) -> tuple[Trainer, Trainer]:
+    """(generalist, one specialist) for the configured algorithm and budget; with a `layout`,
+    their lane batches are sharded over its mesh."""
     from gensp_jax.train import bc, ppo
 
     env, n, b, name = spec.env, spec.train.n_tasks, cfg.budget, cfg.trainer_name
+    lanes_gen, lanes_spec = ((layout.generalist_lanes, layout.specialist_lanes) if layout is not None
+                             else (sharding.no_sharding, sharding.no_sharding))
     if name == "diffrollout":
         if getattr(env, "n_actions", None):
             raise ConfigError("trainer.name", f"diffrollout backpropagates through the dynamics; {spec.name} "
                               "has discrete actions: use ppo, bc or bc_rl")
         weight = cfg.policy.head_penalty
-        return (make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n), b.generalist_episodes, weight),
+        return (make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n), b.generalist_episodes, weight,
+                                 lanes_gen),
                 make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n, specialist=True),
-                                 b.specialist_episodes, weight))
+                                 b.specialist_episodes, weight, lanes_spec))
     make = {"ppo": ppo.make_ppo, "bc_rl": bc.make_bc_rl}.get(name)
     try:
         if make is not None:
-            return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes),
-                    make(cfg.trainer, env, cfg.policy, n, b.specialist_episodes, specialist=True))
+            return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
+                    make(cfg.trainer, env, cfg.policy, n, b.specialist_episodes, specialist=True,
+                         shard_lanes=lanes_spec))
         return bc.make_bc(cfg.trainer, env, cfg.policy, n), bc.make_bc(cfg.trainer, env, cfg.policy, n, True)
     except ValueError as e:  # shape constraints the schema cannot see (minibatches vs batch)
         field, _, message = str(e).partition(": ")
@@ -90,17 +98,29 @@ def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
     return spec.train.replace(data=demos), meta
 
 
+def build_layout(cfg: ExperimentConfig, spec: FamilySpec) -> sharding.Layout:
+    """The configured mesh, after checking that every sharded axis divides by its devices."""
+    layout = sharding.make_layout(cfg.mesh, spec.train.n_tasks)
+    if cfg.trainer_name != "bc":  # BC has no episode batch: only its specialists are split
+        field = "budget.episodes_per_task" if cfg.budget.mode == "matched_per_task" else "budget.episodes_per_update"
+        sharding.check_divisible(layout, cfg.budget.generalist_episodes, cfg.budget.specialist_episodes, field,
+                                 spec.env.horizon, getattr(cfg.trainer, "minibatches", None))
+    return layout
+
+
 def build(cfg: ExperimentConfig) -> Experiment:
     try:
         spec = FAMILIES[cfg.family](**cfg.family_kwargs)
     except ValueError as e:  # e.g. reward tables of the wrong shape
         field, _, message = str(e).partition(": ")
         raise ConfigError(field if message else "family", message or str(e)) from None
-    gen, one = build_trainers(cfg, spec)
+    layout = build_layout(cfg, spec)
+    gen, one = build_trainers(cfg, spec, layout)
     family, meta = spec.train, None
     if cfg.trainer_name in ("bc", "bc_rl"):
         family, meta = attach_demos(cfg, spec)
-    return Experiment(cfg, spec, family, gen, one, make_population(gen, one), meta)
+    population = make_population(gen, one, spmd_axis_name=sharding.TASK_AXIS)
+    return Experiment(cfg, spec, family, gen, one, population, meta, layout)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -114,6 +134,7 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
                          episodes: int | None = None, seed: int | None = None) -> dict:
     """The report's evaluation part for `split`: oracle, both populations, decomposition,
     baselines. Specialists play held-out tasks with the nearest training task's specialist."""
+    state = sharding.fully_addressable(state)  # several hosts: every process evaluates the whole state
     family = split_family(exp, split)
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
@@ -278,55 +299,62 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     t_start = time.perf_counter()
     run_dir = cfg.run_dir
     enable_compilation_cache(cfg.run.compilation_cache)
+    sharding.initialize_distributed(cfg.mesh)  # several hosts: before anything touches the devices
     from gensp_jax.experiment.checkpoint import Checkpointer
 
     exp = build(cfg)  # config errors the schema cannot see surface here, before any file is written
     resuming = check_resumable(run_dir, config)
-    family = exp.train_family
+    layout, primary = exp.layout, sharding.is_primary()
+    family = layout.put(exp.train_family)  # replicated on every device of the mesh
     os.makedirs(run_dir, exist_ok=True)
-    if exp.demos_meta is not None:
+    if exp.demos_meta is not None and primary:
         from gensp_jax.train.bc import save_demos
 
-        save_demos(os.path.join(run_dir, "demos.npz"), family.data, exp.demos_meta)
+        save_demos(os.path.join(run_dir, "demos.npz"), exp.train_family.data, exp.demos_meta)
     ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
+    abstract = exp.abstract_state()
     if resuming and ckpt.latest_step() is not None:
-        state, step = ckpt.restore(exp.abstract_state(), config)
+        # Restored straight into this run's shardings, whatever the device count that wrote it.
+        state, step = ckpt.restore(layout.abstract(abstract), config)
         if step % cfg.run.chunk_updates:
             raise ConfigError("run.chunk_updates", f"{cfg.run.chunk_updates} does not divide the checkpointed "
                               f"update {step}; resume with the chunk size the run was started with")
         log(f"resuming {run_dir} from update {step}")
     else:
-        state, step = jax.jit(exp.trainer.init)(jax.random.PRNGKey(cfg.seed), family), 0
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=1)
-    write_metrics(run_dir, read_metrics(run_dir, up_to_step=step))
-    chunk = jax.jit(make_chunk(exp.trainer, cfg.run.chunk_updates), donate_argnums=0)
+        key = layout.put(jax.random.PRNGKey(cfg.seed))
+        state, step = layout.jit_init(exp.trainer.init, abstract)(key, family), 0
+    if primary:
+        with open(os.path.join(run_dir, "config.json"), "w") as f:
+            json.dump(config, f, indent=1)
+        write_metrics(run_dir, read_metrics(run_dir, up_to_step=step))
+    chunk = layout.jit_chunk(make_chunk(exp.trainer, cfg.run.chunk_updates), abstract)
     chunk = chunk.lower(state, family).compile()  # the run's one training compile
     compile_s = time.perf_counter() - t0
-    report = _loop(exp, state, step, chunk, ckpt, config, log)
+    report = _loop(exp, state, step, chunk, ckpt, config, log, family)
     report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start)
-    if report["status"] == "finished":
+    if report["status"] == "finished" and primary:
         _write_report(run_dir, "report.json", report)
     return report
 
 
-def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log) -> dict:
-    cfg, family = exp.cfg, exp.train_family
+def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, family: TaskFamily) -> dict:
+    cfg, primary = exp.cfg, sharding.is_primary()
     n_chunks = cfg.trainer.updates // cfg.run.chunk_updates
     done_chunks = step // cfg.run.chunk_updates
     status = "finished"
     from tqdm import tqdm
 
     t0 = time.perf_counter()
-    bar = tqdm(total=n_chunks, initial=done_chunks, disable=not cfg.run.progress, unit="chunk",
+    bar = tqdm(total=n_chunks, initial=done_chunks, disable=not (cfg.run.progress and primary), unit="chunk",
                desc=cfg.name, leave=False)
     with StopRequested().installed() as stop, count_compiles() as n_compiles:
         for c in range(done_chunks, n_chunks):
             state, metrics = chunk(state, family)
             step = (c + 1) * cfg.run.chunk_updates
             row = chunk_metrics(step, metrics)
-            append_metrics(cfg.run_dir, row)
+            if primary:
+                append_metrics(cfg.run_dir, row)
             bar.update(1)
             bar.set_postfix(gen=f"{row['generalist']['mean_return']:.4f}",
                             spec=f"{row['specialists']['mean_return']:.4f}")
@@ -359,7 +387,7 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log) -> 
         return {"status": status, "signal": stop.signum, "step": step, "timing": timing}
     report = evaluate_populations(exp, state, "train")
     report.update(status=status, step=step, budget=budget, trainer=cfg.trainer_name, timing=timing)
-    if cfg.run.plots:
+    if cfg.run.plots and primary:
         from gensp_jax.experiment import plots
         plots.write_all(cfg.run_dir, report, read_metrics(cfg.run_dir))
     return report
@@ -370,8 +398,11 @@ def _write_report(run_dir: str, name: str, report: dict) -> None:
         json.dump(report, f, indent=1)
 
 
-def restore_run(run_dir: str):
-    """(Experiment, state, step, config) of the latest checkpoint in a finished or stopped run."""
+def restore_run(run_dir: str, mesh: dict | None = None):
+    """(Experiment, state, step, config) of the latest checkpoint in a finished or stopped run.
+
+    mesh: the `mesh` group to restore onto (default: one device, whatever the run trained on;
+    orbax reshards the checkpoint into it)."""
     from gensp_jax.experiment.checkpoint import Checkpointer
     from gensp_jax.experiment.config import validate
 
@@ -381,9 +412,10 @@ def restore_run(run_dir: str):
     with open(path) as f:
         config = json.load(f)
     config["run_dir"] = run_dir
+    config["mesh"] = dict(mesh or {"devices": 1})
     exp = build(validate(config))
     ckpt = Checkpointer(run_dir, create=False)
-    state, step = ckpt.restore(exp.abstract_state(), config)
+    state, step = ckpt.restore(exp.layout.abstract(exp.abstract_state()), config)
     ckpt.close()
     return exp, state, step, config
 

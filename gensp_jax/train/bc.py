@@ -23,6 +23,7 @@ from gensp_jax.policies.distributions import Categorical, Gaussian
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
+from gensp_jax.sharding import no_sharding
 from gensp_jax.train.ppo import PPOConfig, make_ppo
 
 DEMOS_FORMAT = "gensp_jax.demos"
@@ -223,6 +224,7 @@ class BCTerm:
 
 
 def make_bc_rl(cfg: BCRLConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
-               specialist: bool = False) -> Trainer:
+               specialist: bool = False, shard_lanes=no_sharding) -> Trainer:
     """BC+RL: PPO whose every minibatch step also descends L_BC (see `BCTerm`)."""
-    return make_ppo(cfg, env, policy, n_tasks, episodes, specialist, bc=lambda apply, dist: BCTerm(cfg, apply, dist))
+    return make_ppo(cfg, env, policy, n_tasks, episodes, specialist,
+                    bc=lambda apply, dist: BCTerm(cfg, apply, dist), shard_lanes=shard_lanes)

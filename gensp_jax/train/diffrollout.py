@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from gensp_jax.policies.networks import head_penalty
+from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, init_policy_params, make_optimizer, nonfinite_flag
 from gensp_jax.train.rollout import family_returns, lane_tasks
@@ -40,8 +41,10 @@ class DiffRolloutConfig:
 
 
 def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes: int,
-                     penalty_weight: float = 0.0) -> Trainer:
+                     penalty_weight: float = 0.0, shard_lanes=no_sharding) -> Trainer:
     """Trainer whose update rolls out `episodes` lanes of the family and takes one Adam step.
+
+    shard_lanes: `sharding.LaneSharding` placing the lane batch on a device mesh (default: none).
 
     Metrics per update: loss, mean_return (batch mean of the discounted return), grad_norm,
     nonfinite (1.0 if this update was skipped for non-finite gradients).
@@ -51,9 +54,9 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
 
     def loss_fn(params, family: TaskFamily, key):
         key_tasks, key_lanes = jax.random.split(key)
-        tasks = lane_tasks(key_tasks, family, episodes, cfg.task_sampling)
+        tasks = shard_lanes(lane_tasks(key_tasks, family, episodes, cfg.task_sampling))
         act = lambda obs, tid, desc, t: net.apply(params, obs, tid, desc)
-        returns = family_returns(env, act, family, tasks, jax.random.split(key_lanes, episodes),
+        returns = family_returns(env, act, family, tasks, shard_lanes(jax.random.split(key_lanes, episodes)),
                                  cfg.remat, cfg.unroll)
         mean_return = jnp.mean(returns)
         return -mean_return + penalty_weight * head_penalty(params), mean_return

@@ -18,6 +18,7 @@ from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
+from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
 from gensp_jax.train.rollout import lane_tasks
@@ -235,6 +236,7 @@ class Collector:
     dist: Any
     episodes: int
     cfg: PPOConfig
+    shard: Any = no_sharding  # sharding.LaneSharding of the lane batch
 
     def normalize(self, aux: PPOAux, obs):
         if aux.obs is None:
@@ -249,10 +251,10 @@ class Collector:
         """-> (Transition `[T, L]`, lane task index `[L]`, discounted returns `[L]`)."""
         env, L = self.env, self.episodes
         key_tasks, key_reset, key_steps = jax.random.split(key, 3)
-        tasks = lane_tasks(key_tasks, family, L, self.cfg.task_sampling)
+        tasks = self.shard(lane_tasks(key_tasks, family, L, self.cfg.task_sampling))
         lane = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
         tid, desc = family.task_ids[tasks], family.descriptor[tasks]
-        state = jax.vmap(env.reset)(jax.random.split(key_reset, L), lane)
+        state = jax.vmap(env.reset)(self.shard(jax.random.split(key_reset, L)), lane)
         log_std = params.get("log_std")
 
         def step(carry, inputs):
@@ -265,7 +267,7 @@ class Collector:
             value = self.value(aux, value, tasks)
             u = self.dist.sample(k_act, out, log_std)
             logp = self.dist.log_prob(out, u, log_std)
-            state, reward, done = jax.vmap(env.step)(jax.random.split(k_env, L), lane, state,
+            state, reward, done = jax.vmap(env.step)(self.shard(jax.random.split(k_env, L)), lane, state,
                                                      self.dist.postprocess(u))
             tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward, done=done)
             return (state, disc * env.discount), (tr, disc * reward)
@@ -278,16 +280,18 @@ class Collector:
 
 
 def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
-             specialist: bool = False, bc=None) -> Trainer:
+             specialist: bool = False, bc=None, shard_lanes=no_sharding) -> Trainer:
     """PPO `Trainer` over `episodes` lanes per update. `bc(apply, dist) -> bc.BCTerm` adds the
     behavior-cloning loss for BC+RL. Metrics per update: loss, mean_return, value_loss,
-    entropy, approx_kl, clip_frac, grad_norm, nonfinite (skipped optimizer steps)."""
+    entropy, approx_kl, clip_frac, grad_norm, nonfinite (skipped optimizer steps).
+    shard_lanes: `sharding.LaneSharding` placing the lanes and each minibatch's samples on a
+    device mesh (default: none)."""
     init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
     bc = None if bc is None else bc(apply, dist)
     steps_per_update = cfg.epochs * cfg.minibatches
     optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction,
                                cfg.updates * steps_per_update, cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
-    collector = Collector(env, apply, dist, episodes, cfg)
+    collector = Collector(env, apply, dist, episodes, cfg, shard_lanes)
     n_samples = env.horizon * episodes
     if n_samples % cfg.minibatches:
         raise ValueError(f"trainer.minibatches: {cfg.minibatches} must divide horizon x episodes = {n_samples}")
@@ -345,7 +349,7 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         def epoch(carry, key_epoch):
             key_order, key_mb = jax.random.split(key_epoch)
             order = jax.random.permutation(key_order, n).reshape(cfg.minibatches, -1)
-            batches = jax.tree.map(lambda x: x[order], data)
+            batches = shard_lanes(jax.tree.map(lambda x: x[order], data), axis=1)
             return jax.lax.scan(minibatch, carry, (batches, jax.random.split(key_mb, cfg.minibatches)))
 
         (params, opt_state), stats = jax.lax.scan(
