@@ -9,12 +9,15 @@ Public API (shapes in each docstring):
 - oracles: `lqr` (Riccati, exact linear-policy returns, DARE, series gain), `linear_baselines`,
   `oracle_returns`.
 - evaluation: `task_returns`, `per_task_estimates`, `summarize`, `decomposition`.
+- scale-out (`gensp_jax.sharding`): `MeshConfig`, `make_layout` -> `Layout` (the `tasks x
+  episodes` mesh, state shardings, `jit_init` / `jit_chunk`), `LaneSharding`.
 """
 
 from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
 from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
 from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
 from gensp_jax.population import PopulationState, make_chunk, make_population, vmap_trainer
+from gensp_jax.sharding import LaneSharding, Layout, MeshConfig, make_layout
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
 from gensp_jax.train.base import Trainer, TrainState
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
@@ -24,5 +27,6 @@ __all__ = [
     "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
     "make_population", "vmap_trainer", "Trainer", "TrainState", "DiffRolloutConfig",
     "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",
-    "per_task_estimates", "summarize", "task_returns",
+    "per_task_estimates", "summarize", "task_returns", "LaneSharding", "Layout", "MeshConfig",
+    "make_layout",
 ]
