@@ -109,6 +109,8 @@ def main(argv=None):
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from timing import report
 
+    from gensp_jax.experiment.config import ConfigError
+
     visible = len(jax.devices())
     counts = [int(d) for d in args.devices.split(",")]
     skipped = [d for d in counts if d > visible]
@@ -125,7 +127,11 @@ def main(argv=None):
                 eps = args.episodes_per_task * (d if mode == "weak" else max(counts))
                 overrides = common + split_overrides(text) + [
                     "budget.mode=matched_per_task", f"budget.episodes_per_task={eps}", f"mesh.devices={d}"]
-                r = bench(overrides, args.updates, args.repeats)
+                try:
+                    r = bench(overrides, args.updates, args.repeats)
+                except ConfigError as e:  # e.g. episodes that do not split over d devices
+                    print(f"{label} {mode} {d} devices: skipped: {e}", flush=True)
+                    continue
                 base = base or r
                 r["efficiency"] = r["env_steps_per_s"] / (d / base["devices"] * base["env_steps_per_s"])
                 rows.append({"size": label, "mode": mode, **r})
