@@ -11,6 +11,8 @@ Public API (shapes in each docstring):
 - evaluation: `task_returns`, `per_task_estimates`, `summarize`, `decomposition`.
 - deployment (`gensp_jax.deploy`): `TaskPolicy` (`act(state [obs_dim] or [B, obs_dim], Context)`),
   `Context`, `RouterConfig`, `route`, `export_policy` (ONNX / StableHLO with parity checks).
+- scale-out (`gensp_jax.sharding`): `MeshConfig`, `make_layout` -> `Layout` (the `tasks x
+  episodes` mesh, state shardings, `jit_init` / `jit_chunk`), `LaneSharding`.
 """
 
 from gensp_jax.deploy import Context, RouterConfig, TaskPolicy, export_policy, route
@@ -18,6 +20,7 @@ from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, tas
 from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
 from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
 from gensp_jax.population import PopulationState, make_chunk, make_population, vmap_trainer
+from gensp_jax.sharding import LaneSharding, Layout, MeshConfig, make_layout
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
 from gensp_jax.train.base import Trainer, TrainState
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
@@ -29,4 +32,5 @@ __all__ = [
     "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",
     "per_task_estimates", "summarize", "task_returns", "Context", "RouterConfig", "TaskPolicy",
     "export_policy", "route",
+    "LaneSharding", "Layout", "MeshConfig", "make_layout",
 ]
