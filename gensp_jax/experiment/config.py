@@ -191,6 +191,8 @@ def _trainer(values: Mapping):
     for key in ("lr", "max_grad_norm"):
         if not getattr(trainer, key) > 0:
             raise ConfigError(f"trainer.{key}", f"must be > 0, got {getattr(trainer, key)!r}")
+    if has("window") and (not _is_int(trainer.window) or trainer.window < 0):
+        raise ConfigError("trainer.window", f"must be an integer >= 0 (0: full backpropagation), got {trainer.window!r}")
     if has("batch_size") and (not _is_int(trainer.batch_size) or trainer.batch_size < 0):
         raise ConfigError("trainer.batch_size", f"must be an integer >= 0, got {trainer.batch_size!r}")
     return name, trainer
@@ -214,7 +216,7 @@ def _budget(values: Mapping, n_tasks: int) -> Budget:
 
 def family_n_tasks(name: str, kwargs: Mapping) -> int:
     """N of a family config without building it (explicit value lists win over n_tasks)."""
-    for key in ("a_values",):
+    for key in ("a_values", "tasks"):
         if kwargs.get(key) is not None:
             return len(kwargs[key])
     default = inspect.signature(FAMILIES[name]).parameters["n_tasks"].default

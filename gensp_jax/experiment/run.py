@@ -216,7 +216,7 @@ def chunk_metrics(step: int, metrics) -> dict:
     """One metrics.jsonl line from a chunk's stacked metrics (means over the chunk)."""
     m = jax.device_get(metrics)
     gen, spec = m["generalist"], m["specialists"]
-    return {
+    row = {
         "step": step,
         "generalist": {"loss": float(np.mean(gen["loss"])), "mean_return": float(np.mean(gen["mean_return"])),
                        "grad_norm": float(np.mean(gen["grad_norm"])), "nonfinite": int(np.sum(gen["nonfinite"]))},
@@ -225,6 +225,10 @@ def chunk_metrics(step: int, metrics) -> dict:
                         "grad_norm": float(np.mean(spec["grad_norm"])),
                         "nonfinite": [int(x) for x in np.sum(spec["nonfinite"], axis=0)]},
     }
+    if "param_norm" in gen:  # trainers that log it (differentiable rollouts)
+        row["generalist"]["param_norm"] = float(np.mean(gen["param_norm"]))
+        row["specialists"]["param_norm"] = float(np.mean(spec["param_norm"]))
+    return row
 
 
 def read_metrics(run_dir: str, up_to_step: int | None = None) -> list[dict]:

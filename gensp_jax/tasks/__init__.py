@@ -4,11 +4,13 @@ from gensp_jax.tasks.bandit import BanditEnv, BanditParams, bandit
 from gensp_jax.tasks.base import Env, TaskFamily, nearest_task, normalize_descriptor
 from gensp_jax.tasks.joint import joint2
 from gensp_jax.tasks.linear import FamilySpec, LinearGaussianEnv, LinearParams, scalar_linear
+from gensp_jax.tasks.mjx import cartpole, pendulum, reacher
 
-FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit}
+FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit,
+            "pendulum": pendulum, "cartpole": cartpole, "reacher": reacher}
 
 __all__ = [
     "Env", "TaskFamily", "FamilySpec", "LinearGaussianEnv", "LinearParams", "FAMILIES",
     "scalar_linear", "joint2", "bandit", "BanditEnv", "BanditParams", "nearest_task",
-    "normalize_descriptor",
+    "normalize_descriptor", "pendulum", "cartpole", "reacher",
 ]

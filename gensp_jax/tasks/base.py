@@ -49,6 +49,9 @@ class TaskFamily:
       raw_descriptor: `[N, C]` the un-normalized physical parameters, for reports and plots.
       data: per-task data with leading `[N]` (behavior cloning's demonstrations, padded to a
         common length with a validity mask), or None.
+      obs_mask, act_mask: `[N, obs_dim]` / `[N, act_dim]` 0/1 embeddings of each task's own
+        spaces into the common padded ones (the lesson's phi_i maps) for families of several
+        embodiments, else None. Padded action dims never reach the physics, loss or entropy.
     """
 
     params: PyTree
@@ -58,6 +61,8 @@ class TaskFamily:
     raw_descriptor: jax.Array
     descriptor_names: tuple[str, ...] = struct.field(pytree_node=False, default=())
     data: PyTree = None
+    obs_mask: Any = None
+    act_mask: Any = None
 
     @property
     def n_tasks(self) -> int:
@@ -78,6 +83,8 @@ class TaskFamily:
             task_ids=self.task_ids[idx],
             raw_descriptor=self.raw_descriptor[idx],
             data=jax.tree.map(lambda d: d[idx], self.data),
+            obs_mask=jax.tree.map(lambda m: m[idx], self.obs_mask),
+            act_mask=jax.tree.map(lambda m: m[idx], self.act_mask),
         )
 
     def singletons(self) -> "TaskFamily":
@@ -90,6 +97,8 @@ class TaskFamily:
             task_ids=jnp.zeros((self.n_tasks, 1), jnp.int32),
             raw_descriptor=expand(self.raw_descriptor),
             data=jax.tree.map(expand, self.data),
+            obs_mask=jax.tree.map(expand, self.obs_mask),
+            act_mask=jax.tree.map(expand, self.act_mask),
         )
 
 

@@ -37,14 +37,16 @@ class DiffRolloutConfig:
     max_consecutive_nonfinite: int = 10
     remat: bool = False
     unroll: int = 1
+    window: int = 0
 
 
 def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes: int,
                      penalty_weight: float = 0.0) -> Trainer:
     """Trainer whose update rolls out `episodes` lanes of the family and takes one Adam step.
 
-    Metrics per update: loss, mean_return (batch mean of the discounted return), grad_norm,
-    nonfinite (1.0 if this update was skipped for non-finite gradients).
+    Metrics per update: loss, mean_return (batch mean of the discounted return), grad_norm
+    (before clipping), param_norm, nonfinite (1.0 if this update was skipped for non-finite
+    gradients). `cfg.window` > 0 truncates backpropagation to windows of that many steps.
     """
     optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction, cfg.updates,
                                cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
@@ -54,7 +56,7 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
         tasks = lane_tasks(key_tasks, family, episodes, cfg.task_sampling)
         act = lambda obs, tid, desc, t: net.apply(params, obs, tid, desc)
         returns = family_returns(env, act, family, tasks, jax.random.split(key_lanes, episodes),
-                                 cfg.remat, cfg.unroll)
+                                 cfg.remat, cfg.unroll, cfg.window)
         mean_return = jnp.mean(returns)
         return -mean_return + penalty_weight * head_penalty(params), mean_return
 
@@ -71,7 +73,7 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, "mean_return": mean_return, "grad_norm": optax.tree.norm(grads),
-                   "nonfinite": nonfinite_flag(opt_state)}
+                   "param_norm": optax.tree.norm(params), "nonfinite": nonfinite_flag(opt_state)}
         return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
 
     def act(state: TrainState, obs, task_id, descriptor):

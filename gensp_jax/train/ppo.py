@@ -72,9 +72,12 @@ class MovingStats:
     def create(cls, n_tasks: int):
         return cls(mean=jnp.zeros((n_tasks,)), var=jnp.ones((n_tasks,)), count=jnp.zeros(()))
 
-    def update(self, x, task, decay: float):
-        """Fold in targets `x [B]` of lanes playing `task [B]`."""
+    def update(self, x, task, decay: float, weight=None):
+        """Fold in targets `x [B]` of lanes playing `task [B]` (samples weighted by `weight [B]`,
+        e.g. 0 after an episode terminated)."""
         onehot = jax.nn.one_hot(task, self.mean.shape[0])          # [B, N]
+        if weight is not None:
+            onehot = onehot * weight[:, None]
         n = onehot.sum(0)
         seen = n > 0
         mean = (x @ onehot) / jnp.maximum(n, 1.0)
@@ -110,6 +113,7 @@ class Transition:
     value: jax.Array
     reward: jax.Array
     done: jax.Array
+    valid: jax.Array      # 1.0 while the episode had not terminated before this step
 
 
 def distribution_for(env: Env, cfg: PPOConfig):
@@ -139,17 +143,21 @@ def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
     return adv, adv + values
 
 
-def normalize_advantages(adv, lane_task, n_tasks: int, mode: str):
+def normalize_advantages(adv, lane_task, n_tasks: int, mode: str, valid=None):
     """`adv [T, L]` to zero mean, unit std over the batch, or over each task's lanes
-    (`lane_task [L]`) so tasks with different return scales weigh alike; `none` keeps it."""
+    (`lane_task [L]`) so tasks with different return scales weigh alike; `none` keeps it.
+    Statistics are over the samples where `valid [T, L]` is 1 (all of them if None)."""
     if mode == "none":
         return adv
+    valid = jnp.ones_like(adv) if valid is None else valid
     if mode == "batch":
-        return (adv - adv.mean()) / (adv.std() + 1e-8)
+        mean = jnp.sum(adv * valid) / jnp.maximum(valid.sum(), 1.0)
+        std = jnp.sqrt(jnp.sum(valid * (adv - mean) ** 2) / jnp.maximum(valid.sum(), 1.0))
+        return (adv - mean) / (std + 1e-8)
     onehot = jax.nn.one_hot(lane_task, n_tasks)                 # [L, N]
-    count = adv.shape[0] * onehot.sum(0)                        # [N]
-    mean = (adv.sum(0) @ onehot) / jnp.maximum(count, 1.0)       # [N]
-    var = ((adv**2).sum(0) @ onehot) / jnp.maximum(count, 1.0) - mean**2
+    count = valid.sum(0) @ onehot                               # [N]
+    mean = ((adv * valid).sum(0) @ onehot) / jnp.maximum(count, 1.0)       # [N]
+    var = ((adv**2 * valid).sum(0) @ onehot) / jnp.maximum(count, 1.0) - mean**2
     std = jnp.sqrt(jnp.maximum(var, 0.0)) + 1e-8
     return (adv - (onehot @ mean)[None]) / (onehot @ std)[None]
 
@@ -252,29 +260,41 @@ class Collector:
         tasks = lane_tasks(key_tasks, family, L, self.cfg.task_sampling)
         lane = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
         tid, desc = family.task_ids[tasks], family.descriptor[tasks]
+        act_mask = lane_act_mask(family, tasks)
         state = jax.vmap(env.reset)(jax.random.split(key_reset, L), lane)
         log_std = params.get("log_std")
 
         def step(carry, inputs):
             key_t, t = inputs
-            state, disc = carry
+            state, disc, alive = carry
             k_act, k_env = jax.random.split(key_t)
             raw_obs = jax.vmap(env.observe)(lane, state)
             obs = self.normalize(aux, raw_obs)
             out, value = self.apply(params, obs, tid, desc, t / env.horizon)
             value = self.value(aux, value, tasks)
             u = self.dist.sample(k_act, out, log_std)
-            logp = self.dist.log_prob(out, u, log_std)
+            if act_mask is not None:  # padded dims: a fixed 0, out of the physics and the loss
+                u = u * act_mask
+            logp = self.dist.log_prob(out, u, log_std, act_mask)
             state, reward, done = jax.vmap(env.step)(jax.random.split(k_env, L), lane, state,
                                                      self.dist.postprocess(u))
-            tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward, done=done)
-            return (state, disc * env.discount), (tr, disc * reward)
+            reward = reward * alive  # an env may keep paying after its terminal step; we do not
+            tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward,
+                            done=done, valid=alive)
+            return (state, disc * env.discount, alive * (1.0 - done)), (tr, disc * reward)
 
         xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
-        _, (traj, disc_rewards) = jax.lax.scan(step, (state, jnp.ones(())), xs)
+        init = (state, jnp.ones(()), jnp.ones((L,)))
+        _, (traj, disc_rewards) = jax.lax.scan(step, init, xs)
         # The episode ends at the horizon: the last step is terminal.
         traj = traj.replace(done=traj.done.at[-1].set(True))
         return traj, tasks, disc_rewards.sum(0)
+
+
+def lane_act_mask(family: TaskFamily, tasks):
+    """`[L, act_dim]` action mask of lanes playing `tasks [L]`, or None (one embodiment)."""
+    mask = getattr(family, "act_mask", None)
+    return None if mask is None else jnp.asarray(mask, jnp.float32)[tasks]
 
 
 def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
@@ -317,18 +337,23 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         # Episodes end at the horizon (last step terminal), so nothing is bootstrapped.
         adv, target = compute_gae(traj.reward * cfg.reward_scale, traj.value, traj.done,
                                   jnp.zeros((episodes,)), env.discount, cfg.gae_lambda)
-        adv = normalize_advantages(adv, tasks, family.n_tasks, cfg.advantage_norm)
+        adv = normalize_advantages(adv, tasks, family.n_tasks, cfg.advantage_norm, traj.valid)
         n = env.horizon * episodes
         flat = lambda x: x.reshape((n,) + x.shape[2:])
         per_lane = lambda x: flat(jnp.broadcast_to(x[None], (env.horizon,) + x.shape))
         aux = state.aux
         if aux.value is not None:  # targets in the critic's units, statistics including this batch
-            aux = aux.replace(value=aux.value.update(flat(target), per_lane(tasks), cfg.value_stats_decay))
+            aux = aux.replace(value=aux.value.update(flat(target), per_lane(tasks), cfg.value_stats_decay,
+                                                     flat(traj.valid)))
         critic_target = flat(target) if aux.value is None else aux.value.normalize(flat(target), per_lane(tasks))
         data = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
                 "advantage": flat(adv), "target": critic_target,
                 "task_id": per_lane(family.task_ids[tasks]), "descriptor": per_lane(family.descriptor[tasks]),
-                "time": flat(jnp.broadcast_to((jnp.arange(env.horizon) / env.horizon)[:, None], (env.horizon, episodes)))}
+                "time": flat(jnp.broadcast_to((jnp.arange(env.horizon) / env.horizon)[:, None], (env.horizon, episodes))),
+                "valid": flat(traj.valid)}
+        act_mask = lane_act_mask(family, tasks)
+        if act_mask is not None:
+            data["act_mask"] = per_lane(act_mask)
         alpha = 1.0 if bc is None else bc.alpha(state.step)
 
         def minibatch(carry, inputs):

@@ -18,14 +18,27 @@ from gensp_jax.tasks.base import Env, TaskFamily
 ActFn = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
 
 
+def truncate_gradient(state, t, window: int):
+    """`state` with its gradient stopped at the start of every `window`-step window (t % window
+    == 0, t > 0): truncated backpropagation through time. window 0 keeps the full gradient."""
+    if not window:
+        return state
+    cut = (t % window == 0) & (t > 0)
+    return jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x)
+                        if jnp.issubdtype(x.dtype, jnp.inexact) else x, state)
+
+
 def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key, remat: bool = False,
-                   unroll: int = 1) -> jax.Array:
+                   unroll: int = 1, window: int = 0) -> jax.Array:
     """Discounted return `[]` of one episode; differentiable in whatever `act` closes over.
 
     remat: recompute each step's activations in the backward pass instead of storing them
     (`jax.checkpoint` of the step): less memory traffic for wide batches, more FLOPs.
     unroll: time steps per loop iteration (`lax.scan(unroll=)`): fewer loop trips and kernel
     launches on a GPU, longer compiles.
+    window: truncated backpropagation: no gradient flows through the state across the start of
+    each `window`-step window (0: through the whole episode). Chaotic dynamics (a swinging
+    pendulum) have exploding gradients over long horizons; short windows keep them usable.
     """
     key_reset, key_steps = jax.random.split(key)
     state = env.reset(key_reset, task)
@@ -33,6 +46,7 @@ def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key, remat: 
     def step(carry, inputs):
         key_t, t = inputs
         state, disc, alive = carry
+        state = truncate_gradient(state, t, window)
         action = act(env.observe(task, state), task_id, descriptor, t)
         state, reward, done = env.step(key_t, task, state, action)
         ret = disc * reward * alive
@@ -58,8 +72,9 @@ def lane_tasks(key, family: TaskFamily, n_lanes: int, sampling: str) -> jax.Arra
 
 
 def family_returns(env: Env, act: ActFn, family: TaskFamily, tasks: jax.Array, keys,
-                   remat: bool = False, unroll: int = 1) -> jax.Array:
+                   remat: bool = False, unroll: int = 1, window: int = 0) -> jax.Array:
     """`[L]` returns of lanes playing `tasks [L]` (indices into `family`) with `keys [L]`."""
     lane_params = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
-    run = jax.vmap(lambda task, tid, desc, k: episode_return(env, act, task, tid, desc, k, remat, unroll))
+    run = jax.vmap(lambda task, tid, desc, k: episode_return(env, act, task, tid, desc, k, remat, unroll,
+                                                             window))
     return run(lane_params, family.task_ids[tasks], family.descriptor[tasks], keys)
