@@ -3,8 +3,8 @@
 - `pendulum`: swing-up / balance; mass, length, damping vary.
 - `cartpole`: pole length and mass, cart mass vary.
 - `reacher`: 2- or 3-link planar arm; link lengths and masses vary, a target per task.
-- `brax_family`: any brax `Env` plus a parameter-override function (e.g. `hopper`).
-- `multi_reacher`: 2-link and 3-link reachers in common padded spaces with masks.
+- `brax_adapter.brax_family`: any brax `Env` plus a parameter-override function -> a family
+  (`hopper`: torso mass and friction; `inverted_pendulum`: pole mass).
 """
 
 from gensp_jax.tasks.mjx.base import MJXEnv, PhysState

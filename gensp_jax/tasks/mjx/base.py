@@ -57,6 +57,12 @@ def host_arrays(tree):
     return jax.tree.map(lambda x: np.asarray(x) if isinstance(x, jax.Array) else x, tree)
 
 
+def device_arrays(tree):
+    """`tree` with its numpy arrays as jax arrays: called inside the traced step, so the host
+    constants of `host_arrays` become in-program constants that MJX may index with tracers."""
+    return jax.tree.map(lambda x: jnp.asarray(x) if isinstance(x, np.ndarray) else x, tree)
+
+
 def body_id(mj_model, name: str) -> int:
     import mujoco
 
@@ -149,7 +155,7 @@ class MJXEnv:
         fields = {k: jnp.asarray(v) for k, v in self.overrides(task).items()}
         if "body_mass" in fields:
             fields["body_subtreemass"] = subtree_mass(fields["body_mass"], self.mj_model.body_parentid)
-        return self.model.replace(**fields)
+        return device_arrays(self.model).replace(**fields)
 
     def reset(self, key, task) -> PhysState:
         qpos, qvel = self.init_qpos_qvel(key, task)
@@ -158,7 +164,7 @@ class MJXEnv:
     def physics(self, model, state: PhysState, ctrl: jax.Array):
         """`frame_skip` MJX steps from (qpos, qvel) under `ctrl` -> (qpos, qvel)."""
         mjx = mjx_module()
-        data = self.template.replace(qpos=state.qpos, qvel=state.qvel, ctrl=ctrl)
+        data = device_arrays(self.template).replace(qpos=state.qpos, qvel=state.qvel, ctrl=ctrl)
         data = jax.lax.fori_loop(0, self.frame_skip, lambda _, d: mjx.step(model, d), data)
         return data.qpos, data.qvel
 

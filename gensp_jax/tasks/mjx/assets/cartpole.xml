@@ -3,7 +3,9 @@
      gensp_jax.tasks.mjx.cartpole. No contacts, no rail limits (the reward keeps the cart near 0). -->
 <mujoco model="cartpole">
   <compiler angle="radian" inertiafromgeom="false"/>
-  <option timestep="0.01" integrator="Euler" gravity="0 0 -9.81"/>
+  <option timestep="0.01" integrator="Euler" gravity="0 0 -9.81">
+    <flag constraint="disable" contact="disable" frictionloss="disable" limit="disable" equality="disable" sensor="disable" warmstart="disable"/>
+  </option>
   <default>
     <geom contype="0" conaffinity="0"/>
   </default>

@@ -3,7 +3,9 @@
      gensp_jax.tasks.mjx.reacher; the target is task data, not part of the model. -->
 <mujoco model="reacher2">
   <compiler angle="radian" inertiafromgeom="false"/>
-  <option timestep="0.01" integrator="Euler" gravity="0 0 0"/>
+  <option timestep="0.01" integrator="Euler" gravity="0 0 0">
+    <flag constraint="disable" contact="disable" frictionloss="disable" limit="disable" equality="disable" sensor="disable" warmstart="disable"/>
+  </option>
   <default>
     <geom contype="0" conaffinity="0"/>
     <joint type="hinge" axis="0 0 1" damping="0.5" armature="0.01"/>

@@ -1,0 +1,11 @@
+# brax's MJX hopper (contacts) through the brax adapter: per task torso mass and friction.
+name: hopper
+n_tasks: 8
+torso_mass: [2.5, 5.0]   # kg (model: 3.67)
+friction: [0.6, 1.2]     # sliding friction of every geom (model: 0.9 legs, 1.0 floor)
+horizon: 200
+gamma: 0.99
+seed: 0
+tasks: null              # rows [torso_mass, friction]
+heldout_tasks: null
+n_heldout: 8

@@ -1,0 +1,159 @@
+"""Any brax `Env` plus a parameter-override function -> a task family.
+
+`BraxTaskEnv` wraps an (unwrapped) brax `PipelineEnv` whose physics backend is MJX. For each
+task, `override(sys, task) -> sys` returns the task's `brax.System` (an `mjx.Model`) with
+fields replaced from the task's params; the wrapped env's own `reset` / `step` then run on a
+shallow copy of the brax env holding that system (`env_for`): a new object per traced call,
+so no shared env is mutated while tracing (unlike brax's `DomainRandomizationVmapWrapper`,
+which swaps `sys` on the shared env). Vmapping over tasks batches the overridden fields only.
+
+Episodes end at the brax env's own termination (`state.done`, e.g. the hopper falling) or a
+non-finite observation; the state is then absorbing (kept, reward 0, done stays True). The
+horizon is ours (no brax `EpisodeWrapper`/auto-reset: every episode runs from reset).
+
+`hopper` builds the contact-rich example: brax's MJX hopper with the torso mass and the
+ground-contact friction varied per task.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import io
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from gensp_jax.tasks.mjx.base import (
+    check_range, device_arrays, explicit_tasks, host_arrays, physics_spec, sample_tasks,
+)
+
+
+@struct.dataclass
+class BraxTaskState:
+    """The brax env's `State` (pipeline state, obs, reward, done, metrics, info) and alive `[]`."""
+
+    inner: Any
+    alive: jax.Array
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BraxTaskEnv:
+    """Env contract over a brax env: `reset(key, task)`, `step(key, task, state, action)`,
+    `observe(task, state)`; `override(sys, task) -> sys` gives a task's system."""
+
+    brax_env: Any
+    override: Callable[[Any, Any], Any]
+    obs_dim: int
+    act_dim: int
+    horizon: int
+    discount: float
+
+    def env_for(self, task):
+        env = copy.copy(self.brax_env)
+        env.sys = self.override(device_arrays(self.brax_env.sys), task)
+        return env
+
+    def reset(self, key, task) -> BraxTaskState:
+        return BraxTaskState(inner=self.env_for(task).reset(key), alive=jnp.ones((), bool))
+
+    def step(self, key, task, state: BraxTaskState, action):
+        del key  # brax envs draw their own noise from state.info["rng"]
+        nxt = self.env_for(task).step(state.inner, action)
+        finite = jnp.all(jnp.isfinite(nxt.obs))
+        alive = state.alive & (nxt.done < 0.5) & finite
+        inner = jax.tree.map(lambda new, old: jnp.where(state.alive & finite, new, old), nxt, state.inner)
+        reward = jnp.where(state.alive & finite, nxt.reward, 0.0)
+        return BraxTaskState(inner=inner, alive=alive), reward, ~alive
+
+    def observe(self, task, state: BraxTaskState):
+        return state.inner.obs
+
+
+def brax_env(name: str, **kwargs):
+    """`brax.envs.get_environment(name, backend="mjx", **kwargs)` (quiet import)."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        from brax import envs
+        return envs.get_environment(name, backend="mjx", **kwargs)
+
+
+def brax_family(name: str, env, override, params_fn, names, train_raw, heldout_raw, horizon: int,
+                gamma: float):
+    """A `FamilySpec` of a brax env: raw task parameters `[N, C]` (the descriptor), `params_fn(raw)
+    -> params [N, ...]` (what `override(sys, task)` reads). The env's system is copied to host
+    arrays (see `MJXEnv.model`); each traced step turns them back into in-program constants."""
+    obs_size, act_size = int(env.observation_size), int(env.action_size)
+    env = copy.copy(env)
+    with jax.ensure_compile_time_eval():
+        env.sys = host_arrays(env.sys)
+    task_env = BraxTaskEnv(brax_env=env, override=override, obs_dim=obs_size, act_dim=act_size,
+                           horizon=int(horizon), discount=float(gamma))
+    return physics_spec(name, task_env, params_fn, names, train_raw, heldout_raw)
+
+
+@struct.dataclass
+class HopperParams:
+    """torso_mass [] kg; friction [] sliding friction coefficient of every geom."""
+
+    torso_mass: jax.Array
+    friction: jax.Array
+
+
+def hopper_override(torso: int):
+    def override(sys, task: HopperParams):
+        return sys.replace(
+            body_mass=jnp.asarray(sys.body_mass).at[torso].set(task.torso_mass),
+            geom_friction=jnp.asarray(sys.geom_friction).at[:, 0].set(task.friction))
+    return override
+
+
+def hopper(n_tasks: int = 8, torso_mass: tuple = (2.5, 5.0), friction: tuple = (0.6, 1.2),
+           horizon: int = 200, gamma: float = 0.99, seed: int = 0, tasks=None, heldout_tasks=None,
+           n_heldout: int = 8):
+    """brax's MJX hopper with per-task torso mass (default model: 3.53 kg) and friction (0.9).
+    Descriptor: [torso_mass, friction]."""
+    import mujoco
+
+    ranges = [check_range("torso_mass", torso_mass), check_range("friction", friction)]
+    train = sample_tasks(ranges, n_tasks, seed) if tasks is None else explicit_tasks("tasks", tasks, 2)
+    held = (sample_tasks(ranges, n_heldout, seed + 1) if heldout_tasks is None
+            else explicit_tasks("heldout_tasks", heldout_tasks, 2))
+    env = brax_env("hopper")
+    torso = mujoco.mj_name2id(env.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
+
+    def params(raw):
+        raw = np.asarray(raw, np.float32)
+        return HopperParams(torso_mass=raw[:, 0], friction=raw[:, 1])
+
+    return brax_family("hopper", env, hopper_override(torso), params, ("torso_mass", "friction"),
+                       train, held, horizon, gamma)
+
+
+@struct.dataclass
+class PoleParams:
+    """pole_mass [] kg of brax's inverted pendulum."""
+
+    pole_mass: jax.Array
+
+
+def inverted_pendulum(n_tasks: int = 4, pole_mass: tuple = (2.0, 8.0), horizon: int = 100,
+                      gamma: float = 0.99, seed: int = 0, n_heldout: int = 4):
+    """brax's MJX inverted pendulum (cart-pole balance) with the pole mass varied (model: ~5 kg);
+    the small brax example for the adapter (tests, quick checks). Descriptor: [pole_mass]."""
+    import mujoco
+
+    ranges = [check_range("pole_mass", pole_mass)]
+    env = brax_env("inverted_pendulum")
+    pole = mujoco.mj_name2id(env.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole")
+
+    def override(sys, task: PoleParams):
+        return sys.replace(body_mass=jnp.asarray(sys.body_mass).at[pole].set(task.pole_mass))
+
+    params = lambda raw: PoleParams(pole_mass=np.asarray(raw, np.float32)[:, 0])
+    return brax_family("inverted_pendulum", env, override, params, ("pole_mass",),
+                       sample_tasks(ranges, n_tasks, seed), sample_tasks(ranges, n_heldout, seed + 1),
+                       horizon, gamma)

@@ -1,0 +1,239 @@
+"""MJX physics families: structure under jit + vmap, physics of the overrides, gradients.
+
+CPU compile of MJX programs is expensive, so every family compiles ONE rollout function
+(module fixture) that the structural and physical checks share; the gradient check compiles
+one value_and_grad.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gensp_jax.experiment.config import ConfigError, validate
+from gensp_jax.tasks import FAMILIES
+from gensp_jax.tasks.mjx import cartpole, pendulum, reacher
+from gensp_jax.tasks.mjx.base import mjx_module
+from gensp_jax.tasks.mjx.reacher import fingertip
+
+G = 9.81
+STEPS = 120  # pendulum rollouts: 4.8 s at 0.04 s a step, >= 2 small-angle periods of L <= 1.5 m
+
+
+def rollout(env, steps):
+    """jit(vmap) rollout of `steps` steps under given actions: (keys [L], lane params, actions
+    [L, steps, act_dim]) -> (obs [L, steps+1, obs_dim], reward, done [L, steps], qpos [L, steps])."""
+
+    def one(key, task, actions):
+        state = env.reset(key, task)
+
+        def step(state, a):
+            nxt, r, d = env.step(None, task, state, a)
+            return nxt, (env.observe(task, nxt), r, d, nxt.qpos)
+
+        _, (obs, r, d, q) = jax.lax.scan(step, state, actions)
+        return jnp.concatenate([env.observe(task, state)[None], obs]), r, d, q
+
+    return jax.jit(jax.vmap(one))
+
+
+def stack_tasks(spec, rows):
+    """Lane params from explicit raw rows through the family's own builder."""
+    return jax.tree.map(jnp.asarray, spec.train.params) if rows is None else rows
+
+
+@pytest.fixture(scope="module")
+def pend():
+    """A 4-task pendulum with zero damping and lengths 0.5..1.5 (and one damped task), its
+    rollout compiled once for STEPS steps."""
+    spec = pendulum(tasks=[[1.0, 0.5, 0.0], [1.0, 1.5, 0.0], [0.5, 1.0, 0.0], [1.0, 1.0, 0.3]], start="down")
+    return spec, rollout(spec.env, STEPS)
+
+
+@pytest.fixture(scope="module")
+def small_families():
+    """Cart-pole and 2- and 3-link reachers, N=2, 10-step rollouts compiled once each."""
+    specs = [cartpole(n_tasks=2, horizon=5, frame_skip=1), reacher(n_tasks=2, horizon=5, frame_skip=1),
+             reacher(n_tasks=2, n_links=3, horizon=5, frame_skip=1)]
+    return [(s, rollout(s.env, s.env.horizon)) for s in specs]
+
+
+def test_registered_physics_families_validate():
+    for name in ("pendulum", "cartpole", "reacher"):
+        assert name in FAMILIES
+        spec = FAMILIES[name](n_tasks=3)
+        fam = spec.train
+        assert fam.descriptor.shape == (3, len(fam.descriptor_names))
+        assert np.all(np.isfinite(fam.descriptor)) and spec.heldout.task_ids.max() < 3
+
+
+def test_families_reset_and_step_under_jit_vmap(pend, small_families):
+    """Every family: finite observations of the declared shape, finite rewards, no termination."""
+    for spec, run in [pend] + small_families:
+        env, n = spec.env, spec.train.n_tasks
+        steps = STEPS if spec.name == "pendulum" else env.horizon
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        actions = jax.random.normal(jax.random.PRNGKey(1), (n, steps, env.act_dim))
+        obs, r, d, _ = run(keys, jax.tree.map(jnp.asarray, spec.train.params), actions)
+        assert obs.shape == (n, steps + 1, env.obs_dim), spec.name
+        assert r.shape == d.shape == (n, steps)
+        assert bool(jnp.all(jnp.isfinite(obs))) and bool(jnp.all(jnp.isfinite(r))), spec.name
+        assert not bool(jnp.any(d)), spec.name
+
+
+def small_angle_period(qpos, dt):
+    """Mean period of oscillations of qpos about pi from its upward zero crossings
+    (linearly interpolated)."""
+    x = np.asarray(qpos) - np.pi
+    i = np.nonzero((x[:-1] < 0) & (x[1:] >= 0))[0]
+    t = (i + x[i] / (x[i] - x[i + 1])) * dt  # crossing time
+    return np.mean(np.diff(t))
+
+
+def test_pendulum_period_matches_physical_pendulum(pend):
+    """Free small oscillations (0.1 rad, no torque) of a uniform rod: T = 2 pi sqrt(2 L / (3 g))
+    (I_pivot = m L^2 / 3, centre of mass at L / 2). Euler at 0.01 s has O(dt) phase error:
+    1% tolerance is the measured error (~0.2%) with margin. The period does not depend on mass."""
+    spec, run = pend
+    env = spec.env
+    keys = jax.random.split(jax.random.PRNGKey(2), 4)
+    _, _, _, q = run(keys, jax.tree.map(jnp.asarray, spec.train.params), jnp.zeros((4, STEPS, 1)))
+    q = np.asarray(q[..., 0])
+    periods = [small_angle_period(q[i], env.dt) for i in range(3)]
+    for L, T in zip([0.5, 1.5, 1.0], periods):
+        expected = 2 * np.pi * np.sqrt(2 * L / (3 * G))
+        assert abs(T - expected) / expected < 0.01, (L, T, expected)
+    assert periods[1] > periods[0] * 1.6  # sqrt(3) longer for the 3x longer rod
+    # damping 0.3 N m s: the amplitude decays; undamped it is kept (within 2% over 4.8 s)
+    amp = lambda x, sl: np.max(np.abs(x[sl] - np.pi))
+    assert amp(q[3], slice(-30, None)) < 0.7 * amp(q[3], slice(0, 30))
+    assert amp(q[2], slice(-30, None)) > 0.98 * amp(q[2], slice(0, 30))
+
+
+def test_pendulum_mass_scales_torque_response(pend):
+    """From rest at the bottom, a constant torque tau gives theta_ddot = tau / (m L^2 / 3): half
+    the mass, twice the angle after a short time (first 3 steps, small displacement; 5%)."""
+    spec, run = pend
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    actions = jnp.zeros((4, STEPS, 1)).at[:, :3].set(0.5)
+    _, _, _, q0 = run(keys, jax.tree.map(jnp.asarray, spec.train.params), jnp.zeros((4, STEPS, 1)))
+    _, _, _, q1 = run(keys, jax.tree.map(jnp.asarray, spec.train.params), actions)
+    delta = np.asarray(q1 - q0)[:, 2, 0]  # same initial state: the torque's effect alone
+    # task 2 (m=0.5, L=1) vs the damped task 3 (m=1, L=1: damping's effect after 0.12 s is small)
+    assert 1.85 < delta[2] / delta[3] < 2.15
+    # task 0 (m=1, L=0.5) vs task 1 (m=1, L=1.5): inertia ratio 9
+    assert 8.0 < delta[0] / delta[1] < 10.0
+
+
+def test_reacher_overrides_match_mjx_kinematics(small_families):
+    """The overridden link lengths move MJX's own fingertip site to the closed-form tip."""
+    mjx = mjx_module()
+    spec = small_families[2][0]  # the 3-link arm: two overridden child offsets and the tip site
+    env = spec.env
+    q = jnp.array([0.3, -0.7, 1.1])
+    site = jax.jit(jax.vmap(lambda task: mjx.kinematics(
+        env.model_for(task), env.template.replace(qpos=q)).site_xpos[0, :2]))
+    tips = jax.vmap(lambda task: fingertip(q, task.lengths))(jax.tree.map(jnp.asarray, spec.train.params))
+    np.testing.assert_allclose(site(jax.tree.map(jnp.asarray, spec.train.params)), tips, atol=1e-5)
+
+
+def test_gradients_through_mjx_match_finite_differences():
+    """d return / d (actions, pole length) through 3 cart-pole physics steps vs central
+    differences (the same compiled function evaluates both). float32, eps 1e-2 on a smooth
+    3-step map: 3% relative agreement (measured ~0.5%)."""
+    spec = cartpole(n_tasks=1, horizon=3, frame_skip=1)
+    env, task = spec.env, spec.train[0]
+    key = jax.random.PRNGKey(4)
+
+    def ret(actions, length):
+        t = task.replace(pole_length=length)
+        state = env.reset(key, t)
+
+        def step(s, a):
+            s, r, _ = env.step(None, t, s, a)
+            return s, r
+
+        return jnp.sum(jax.lax.scan(step, state, actions)[1])
+
+    actions = 0.3 * jax.random.normal(key, (3, 1))
+    length = jnp.asarray(task.pole_length)
+    value_and_grad = jax.jit(jax.value_and_grad(ret, argnums=(0, 1)))
+    _, (g_a, g_l) = value_and_grad(actions, length)
+    eps, fd = 1e-2, []
+    for d_a, d_l in [(jnp.eye(3)[i][:, None], 0.0) for i in range(3)] + [(jnp.zeros((3, 1)), 1.0)]:
+        plus = value_and_grad(actions + eps * d_a, length + eps * d_l)[0]
+        minus = value_and_grad(actions - eps * d_a, length - eps * d_l)[0]
+        fd.append((plus - minus) / (2 * eps))
+    analytic = jnp.concatenate([g_a[:, 0], g_l[None]])
+    np.testing.assert_allclose(jnp.stack(fd), analytic, rtol=3e-2, atol=1e-3 * float(jnp.max(jnp.abs(analytic))))
+    assert float(jnp.abs(g_l)) > 0  # the override is differentiable
+
+
+def test_bad_physics_config_is_one_line():
+    base = {"family": {"name": "pendulum", "mass": [2.0, 1.0]}, "policy": {}, "trainer": {"name": "ppo"},
+            "budget": {"mode": "matched_per_task", "episodes_per_task": 2}, "run_dir": "/tmp/x"}
+    from gensp_jax.experiment.run import build
+
+    with pytest.raises(ConfigError, match="family.mass"):
+        build(validate(base))
+    with pytest.raises(ConfigError, match="family.start"):
+        build(validate({**base, "family": {"name": "cartpole", "start": "sideways"}}))
+    with pytest.raises(ConfigError, match="family.n_links"):
+        build(validate({**base, "family": {"name": "reacher", "n_links": 4}}))
+
+
+def test_masked_action_dims_have_no_effect_on_ppo_loss():
+    """Padded action dims (act_mask 0): whatever the sampled value or the network's output there,
+    the PPO loss, its gradient and the entropy are unchanged (multi-embodiment families)."""
+    from gensp_jax.policies.distributions import Gaussian
+    from gensp_jax.train.ppo import PPOConfig, ppo_loss
+
+    dist, cfg = Gaussian(3), PPOConfig(ent_coef=0.1)
+    mask = jnp.array([[1.0, 1.0, 0.0]] * 4)
+    key_o, key_a = jax.random.split(jax.random.PRNGKey(5))
+    base_out = jax.random.normal(key_o, (4, 3))
+
+    def apply(params, obs, tid, desc, time):
+        return params["out"] + 0.0 * obs[:, :1], jnp.zeros(obs.shape[0])
+
+    def loss(pad_out, pad_action):
+        params = {"out": base_out.at[:, 2].set(pad_out), "log_std": jnp.array([-0.5, -0.5, 3.0 * pad_out[0]])}
+        action = jax.random.normal(key_a, (4, 3)).at[:, 2].set(pad_action)
+        batch = {"obs": jnp.ones((4, 2)), "task_id": jnp.zeros(4, jnp.int32), "descriptor": jnp.zeros((4, 1)),
+                 "action": action, "log_prob": jnp.full(4, -2.0), "advantage": jnp.array([1.0, -1.0, 0.5, 0.2]),
+                 "target": jnp.zeros(4), "act_mask": mask}
+        value, stats = ppo_loss(dist, apply, params, batch, cfg)
+        return value, stats["entropy"]
+
+    (l0, h0), (l1, h1) = loss(jnp.zeros(4), jnp.zeros(4)), loss(jnp.full(4, 0.7), jnp.full(4, -3.0))
+    np.testing.assert_allclose([l0, h0], [l1, h1], rtol=1e-6)
+    g = jax.grad(lambda p: loss(p, jnp.zeros(4))[0])(jnp.zeros(4))
+    assert float(jnp.max(jnp.abs(g))) == 0.0
+
+
+@pytest.mark.slow
+def test_brax_adapter_wraps_brax_env_and_trains():
+    """brax's MJX inverted pendulum with the pole mass per task: PPO (generalist + specialists)
+    runs a few updates; returns are finite, episodes terminate (the pole falls) and training
+    raises the generalist's return (random pole-balancing lasts a few steps)."""
+    from gensp_jax.policies.networks import PolicyConfig
+    from gensp_jax.population import make_chunk, make_population
+    from gensp_jax.tasks.mjx.brax_adapter import inverted_pendulum
+    from gensp_jax.train.ppo import PPOConfig, make_ppo
+
+    spec = inverted_pendulum(n_tasks=2, horizon=30)
+    env, fam = spec.env, spec.train
+    assert (env.obs_dim, env.act_dim) == (4, 1)
+    cfg = PPOConfig(updates=8, minibatches=2, epochs=2, lr=3e-3)
+    policy = PolicyConfig(context="descriptor", head_hidden=(32,))
+    pop = make_population(make_ppo(cfg, env, policy, 2, 32), make_ppo(cfg, env, policy, 2, 16, specialist=True))
+    state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)
+    chunk = jax.jit(make_chunk(pop, 8))
+    state, metrics = chunk(state, fam)
+    gen = np.asarray(metrics["generalist"]["mean_return"])
+    assert np.all(np.isfinite(gen)) and np.all(np.isfinite(np.asarray(metrics["specialists"]["mean_return"])))
+    assert int(state.generalist.step) == 8
+    assert gen[-1] < 30.0  # episodes end before the horizon: termination reaches the trainer
+    assert gen[-3:].mean() > gen[:3].mean()
