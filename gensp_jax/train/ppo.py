@@ -165,20 +165,25 @@ def normalize_advantages(adv, lane_task, n_tasks: int, mode: str, valid=None):
 def ppo_loss(dist, apply, params, batch, cfg: PPOConfig):
     """Clipped surrogate + value loss - entropy bonus on a minibatch dict of flat arrays:
     obs `[B, obs_dim]`, task_id, descriptor, action, log_prob, advantage, target `[B]` (the
-    value target in the critic's units: normalized when `normalize_value`)."""
+    value target in the critic's units: normalized when `normalize_value`). Optional: `valid [B]`
+    weights samples (0 after an episode terminated), `act_mask [B, act_dim]` keeps padded action
+    dimensions out of the log-probabilities and the entropy."""
     out, value = apply(params, batch["obs"], batch["task_id"], batch["descriptor"], batch.get("time"))
     log_std = params.get("log_std")
-    logp = dist.log_prob(out, batch["action"], log_std)
+    act_mask = batch.get("act_mask")
+    logp = dist.log_prob(out, batch["action"], log_std, act_mask)
     ratio = jnp.exp(logp - batch["log_prob"])
     adv = batch["advantage"]
+    valid = batch.get("valid", jnp.ones_like(adv))
+    mean = lambda x: jnp.sum(x * valid) / jnp.maximum(jnp.sum(valid), 1.0)
     surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv)
-    policy_loss = -surrogate.mean()
-    value_loss = 0.5 * jnp.mean((value - batch["target"]) ** 2)
-    entropy = dist.entropy(out, log_std).mean()
+    policy_loss = -mean(surrogate)
+    value_loss = 0.5 * mean((value - batch["target"]) ** 2)
+    entropy = mean(dist.entropy(out, log_std, act_mask))
     loss = policy_loss + cfg.vf_coef * value_loss - cfg.ent_coef * entropy
     stats = {"policy_loss": policy_loss, "value_loss": value_loss, "entropy": entropy,
-             "approx_kl": jnp.mean(batch["log_prob"] - logp),
-             "clip_frac": jnp.mean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32))}
+             "approx_kl": mean(batch["log_prob"] - logp),
+             "clip_frac": mean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32))}
     return loss, stats
 
 
