@@ -1,0 +1,212 @@
+"""MJX families on one device: raw step throughput, our PPO against brax's PPO, time to a return.
+
+Three tables in one call (each also in `benchmarks/results/mjx_*_<backend>.json`):
+1. raw: env steps/s of each family's jitted, vmapped `lax.scan` of `--steps` steps with random
+   actions at each lane count of `--lanes` (physics steps/s = env steps/s x frame_skip).
+2. ppo: our PPO (generalist + N vmapped specialists in one program, N = `--n-tasks`) on the brax
+   adapter's family of `--ppo-env` against `brax.training.agents.ppo.train` on the same brax env
+   with the same number of parallel envs (our lanes, both populations), episode length and
+   minibatching. env-steps/s for ours: timed jitted chunks after an ahead-of-time compile; for
+   brax: between its first and last progress callback (compile and evaluation excluded as far
+   as brax allows: its evals run inside that span, so brax's figure is a lower bound).
+3. threshold: wall-clock seconds (after compile) until the generalist's training return
+   (undiscounted: the family runs with gamma 1) / brax's eval return first reaches
+   `--threshold`.
+
+brax's trainers call `jax.device_put_replicated`, removed in jax 0.10 (google/brax#671):
+`brax_shim()` re-adds it through `jax.device_put` with a `NamedSharding`.
+
+CPU check: python benchmarks/bench_mjx.py --lanes 64 --steps 20 --families pendulum --n-tasks 2 \
+  --ppo-lanes 64 --ppo-updates 2 --brax-timesteps 20000
+GPU: python benchmarks/bench_mjx.py   (defaults: 4096,32768 lanes; N=16; inverted_pendulum)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gensp_jax import PolicyConfig, make_chunk, make_population
+from gensp_jax.tasks import FAMILIES
+from gensp_jax.train.ppo import PPOConfig, make_ppo
+
+RESULTS = os.path.join(os.path.dirname(__file__), "results")
+
+
+def lane_params(family, lanes: int):
+    idx = jnp.arange(lanes) % family.n_tasks
+    return jax.tree.map(lambda p: jnp.asarray(p)[idx], family.params)
+
+
+def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
+    spec = FAMILIES[name](n_tasks=8)
+    env = spec.env
+
+    def run(keys, tasks):
+        def one(key, task):
+            state = env.reset(key, task)
+
+            def step(s, k):
+                s, r, _ = env.step(k, task, s, jax.random.normal(k, (env.act_dim,)))
+                return s, r
+
+            return jnp.sum(jax.lax.scan(step, state, jax.random.split(key, steps))[1])
+
+        return jax.vmap(one)(keys, tasks)
+
+    keys, tasks = jax.random.split(jax.random.PRNGKey(0), lanes), lane_params(spec.train, lanes)
+    t0 = time.perf_counter()
+    f = jax.jit(run).lower(keys, tasks).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(f(keys, tasks))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(keys, tasks))
+        times.append(time.perf_counter() - t0)
+    t = statistics.median(times)
+    frame_skip = getattr(env, "frame_skip", 1)
+    return {"family": name, "lanes": lanes, "steps": steps, "compile_s": compile_s,
+            "env_steps_per_s": lanes * steps / t, "physics_steps_per_s": lanes * steps * frame_skip / t}
+
+
+def ppo_config(args, updates: int) -> PPOConfig:
+    return PPOConfig(updates=updates, epochs=args.epochs, minibatches=args.minibatches, lr=3e-4,
+                     normalize_obs=True, lr_schedule="constant")
+
+
+def ours(args, spec) -> dict:
+    """Our PPO: throughput of timed chunks, then chunks until the threshold (or the budget)."""
+    env, fam, n = spec.env, spec.train, spec.train.n_tasks
+    per_task = args.ppo_lanes // (2 * n)  # half the lanes to the generalist, half to the specialists
+    policy = PolicyConfig(context="descriptor", context_hidden=(32,), context_dim=16, head_hidden=(64, 64))
+    cfg = ppo_config(args, args.ppo_updates * 1000)
+    pop = make_population(make_ppo(cfg, env, policy, n, n * per_task),
+                          make_ppo(cfg, env, policy, n, per_task, specialist=True))
+    state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)
+    t0 = time.perf_counter()
+    chunk = jax.jit(make_chunk(pop, args.ppo_updates), donate_argnums=0).lower(state, fam).compile()
+    compile_s = time.perf_counter() - t0
+    steps_per_call = args.ppo_updates * 2 * n * per_task * env.horizon
+    t_start, times, reached, curve = time.perf_counter(), [], None, []
+    while time.perf_counter() - t_start < args.time_budget:
+        t0 = time.perf_counter()
+        state, metrics = chunk(state, fam)
+        ret = float(np.asarray(metrics["generalist"]["mean_return"])[-1])
+        times.append(time.perf_counter() - t0)
+        curve.append((len(times) * steps_per_call, time.perf_counter() - t_start, ret))
+        if reached is None and ret >= args.threshold:
+            reached = time.perf_counter() - t_start
+            if len(times) >= 3:
+                break
+    t = statistics.median(times[1:] or times)
+    return {"trainer": "ours (gen + spec)", "lanes": 2 * n * per_task, "n_tasks": n, "compile_s": compile_s,
+            "env_steps_per_s": steps_per_call / t, "time_to_threshold_s": reached, "curve": curve}
+
+
+def brax_shim():
+    """Re-add `jax.device_put_replicated` (removed in jax 0.10) for brax's trainers."""
+    if hasattr(jax, "device_put_replicated"):
+        return
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    def device_put_replicated(x, devices):
+        sharding = NamedSharding(Mesh(np.asarray(devices), ("d",)), PartitionSpec("d"))
+        return jax.tree.map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+
+    jax.device_put_replicated = device_put_replicated
+
+
+def brax_ppo(args, name: str, horizon: int) -> dict:
+    brax_shim()
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from brax import envs
+        from brax.training.agents.ppo import train as ppo
+    env = envs.get_environment(name, backend="mjx")
+    marks = []
+
+    def progress(step, metrics):
+        marks.append((int(step), time.perf_counter(), float(metrics.get("eval/episode_reward", np.nan))))
+
+    lanes = args.ppo_lanes
+    t0 = time.perf_counter()
+    ppo.train(environment=env, num_timesteps=args.brax_timesteps, episode_length=horizon, num_envs=lanes,
+              batch_size=lanes // args.minibatches, num_minibatches=args.minibatches, unroll_length=args.unroll,
+              num_updates_per_batch=args.epochs, learning_rate=3e-4, discounting=0.99, normalize_observations=True,
+              num_evals=args.brax_evals, num_eval_envs=128, seed=0, progress_fn=progress)
+    total = time.perf_counter() - t0
+    (s0, t_first, _), (s1, t_last, _) = marks[0], marks[-1]
+    reached = next((t - t_first for s, t, r in marks if r >= args.threshold), None)
+    return {"trainer": "brax ppo", "lanes": lanes, "n_tasks": 1, "compile_s": t_first - t0,
+            "env_steps_per_s": (s1 - s0) / max(t_last - t_first, 1e-9), "time_to_threshold_s": reached,
+            "total_s": total, "curve": [(s, t - t_first, r) for s, t, r in marks]}
+
+
+def write(name: str, payload: dict, out: str):
+    os.makedirs(out, exist_ok=True)
+    path = os.path.join(out, f"mjx_{name}_{jax.default_backend()}.json")
+    with open(path, "w") as f:
+        json.dump({"backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
+                   "jax": jax.__version__, **payload}, f, indent=1)
+    print(f"wrote {path}")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--families", default="pendulum,cartpole,reacher,hopper")
+    p.add_argument("--lanes", default="4096,32768")
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--ppo-env", default="inverted_pendulum", help="a brax env registered in FAMILIES")
+    p.add_argument("--n-tasks", type=int, default=16)
+    p.add_argument("--ppo-lanes", type=int, default=4096, help="parallel episodes per update, both populations")
+    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument("--ppo-updates", type=int, default=5, help="updates per timed chunk")
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--minibatches", type=int, default=8)
+    p.add_argument("--unroll", type=int, default=20, help="brax's unroll_length")
+    p.add_argument("--threshold", type=float, default=150.0)
+    p.add_argument("--time-budget", type=float, default=90.0, help="seconds of our training for the threshold")
+    p.add_argument("--brax-timesteps", type=int, default=5_000_000)
+    p.add_argument("--brax-evals", type=int, default=10)
+    p.add_argument("--skip", default="", help="comma list of parts to skip: raw,ours,brax")
+    p.add_argument("--out", default=RESULTS)
+    args = p.parse_args()
+    skip = set(filter(None, args.skip.split(",")))
+    print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
+    if "raw" not in skip:
+        rows = [raw_throughput(f, int(n), args.steps, args.repeats)
+                for f in args.families.split(",") for n in args.lanes.split(",")]
+        print(f"{'family':>18} {'lanes':>6} {'compile s':>9} {'env-steps/s':>12} {'phys-steps/s':>12}")
+        for r in rows:
+            print(f"{r['family']:>18} {r['lanes']:>6} {r['compile_s']:>9.1f} {r['env_steps_per_s']:>12.3g} "
+                  f"{r['physics_steps_per_s']:>12.3g}")
+        write("raw", {"rows": rows}, args.out)
+    rows = []
+    if "ours" not in skip:
+        spec = FAMILIES[args.ppo_env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
+        rows.append(ours(args, spec))
+    if "brax" not in skip:
+        rows.append(brax_ppo(args, args.ppo_env, args.horizon))
+    if rows:
+        print(f"{'trainer':>18} {'lanes':>6} {'N':>3} {'compile s':>9} {'env-steps/s':>12} {'t->' + str(args.threshold):>10}")
+        for r in rows:
+            t = r["time_to_threshold_s"]
+            print(f"{r['trainer']:>18} {r['lanes']:>6} {r['n_tasks']:>3} {r['compile_s']:>9.1f} "
+                  f"{r['env_steps_per_s']:>12.3g} {('%.1f s' % t) if t is not None else 'not reached':>10}")
+        write("ppo", {"ppo_env": args.ppo_env, "horizon": args.horizon, "threshold": args.threshold,
+                      "rows": rows}, args.out)
+
+
+if __name__ == "__main__":
+    main()
