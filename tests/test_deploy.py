@@ -278,7 +278,7 @@ def test_dissimilarity_and_facts_validation():
 
 
 def test_defaults_file_matches_router_config():
-    """configs/deploy/default.yaml documents the defaults; it must say what the code does."""
+    """configs/deploy.yaml documents the defaults; it must say what the code does."""
     assert router.load_router_config() == router.RouterConfig()
     assert math.isclose(router.RouterConfig().max_regret_rel, 0.05)
 

@@ -34,13 +34,13 @@ from gensp_jax.experiment.config import ConfigError
 
 CRITERIA = ("worst_case_floor", "data_scarcity", "dynamics_similarity", "mean_regret")
 PLANS = ("generalist", "specialists", "hybrid")
-DEFAULTS_PATH = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "deploy",
-                                             "default.yaml"))
+# Beside the Hydra groups, not one of them: the router's config is not part of a training run's.
+DEFAULTS_PATH = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "deploy.yaml"))
 
 
 @dataclasses.dataclass(frozen=True)
 class RouterConfig:
-    """Thresholds (documented in `configs/deploy/default.yaml`, the same defaults) and the
+    """Thresholds (documented in `configs/deploy.yaml`, the same defaults) and the
     per-task facts: `floor`, `safety`, `data` are one value for all tasks or one per task."""
 
     max_regret_rel: float = 0.05
@@ -105,7 +105,7 @@ def validate_router_config(values: dict) -> RouterConfig:
 
 
 def load_router_config(overrides: list[str] = (), path: str | None = None) -> RouterConfig:
-    """Defaults from `configs/deploy/default.yaml`, then the YAML at `path`, then dotted
+    """Defaults from `configs/deploy.yaml`, then the YAML at `path`, then dotted
     `overrides` (`deploy.KEY=VALUE` or `KEY=VALUE`, values parsed as YAML)."""
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
