@@ -60,7 +60,7 @@ def bench_size(width: int, n_tasks: int, batch: int, repeats: int, onnx_ok: bool
     formats = ex.FORMATS if onnx_ok else ("stablehlo",)
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
-        meta = ex.export_policy(policy, out, formats, platforms=(jax.default_backend(),))
+        meta = ex.export_policy(policy, out, formats, platforms=(jax.export.default_export_platform(),))
         export_s = time.perf_counter() - t0
         exported, _ = ex.load_stablehlo(os.path.join(out, meta["artifacts"]["stablehlo"]["file"]))
         call = jax.jit(exported.call)

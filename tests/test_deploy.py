@@ -183,7 +183,7 @@ def test_task_policy_load_follows_deployment(runs, deployed):
 
 def test_gensp_export_cli_on_a_routed_run(runs, deployed, tmp_path, capsys):
 
-    ex.main([runs["A0"], "--out", str(tmp_path), "--platforms", "cpu"])
+    ex.main([runs["A0"], "--out", str(tmp_path), "--platforms", jax.export.default_export_platform()])
     printed = capsys.readouterr().out
     assert "policy_hybrid.onnx" in printed and "policy_hybrid.stablehlo" in printed
     with open(tmp_path / "policy_hybrid.json") as f:

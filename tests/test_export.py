@@ -88,7 +88,8 @@ def hybrid_policy(overrides, seed=0):
 
 
 def check_exports(policy, tmp_path):
-    meta = ex.export_policy(policy, str(tmp_path), batch=64, platforms=("cpu",))
+    # Lowered for this machine's platform only (cpu here, cuda on a GPU): half the lowering work.
+    meta = ex.export_policy(policy, str(tmp_path), batch=64, platforms=(jax.export.default_export_platform(),))
     for fmt in ex.FORMATS:
         p = meta["artifacts"][fmt]["parity"]
         assert p["ok"], (fmt, p)
