@@ -46,6 +46,8 @@ EXTRAS = {
                                     "trainer.log_std=state_dependent", "trainer.share_encoder=true",
                                     "trainer.normalize_obs=true"],
     "categorical": ["experiment=bandit", "policy.context=one_hot", "policy.head=multihead"],
+    "linear_skip_state_dependent": ["policy.context=descriptor", "policy.head=film", "policy.linear_skip=true",
+                                    "trainer=ppo", "trainer.log_std=state_dependent"],
 }
 
 
