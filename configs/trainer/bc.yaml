@@ -8,6 +8,7 @@ max_grad_norm: 1.0
 batch_size: 0
 init_log_std: -1.0
 demos_per_task: 64          # an int, or one int per task (data-limited tasks)
+demos_total: 0               # > 0: a fixed total n of demos, n/N per task (overrides demos_per_task)
 data_seed: 0
 dataset: null               # a demos.npz (gensp_jax.demos v1) to load instead of generating
 max_consecutive_nonfinite: 10

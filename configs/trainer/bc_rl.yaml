@@ -25,6 +25,7 @@ advantage_norm: per_task       # per_task | batch | none
 task_sampling: stratified
 max_consecutive_nonfinite: 10
 demos_per_task: 64
+demos_total: 0               # > 0: a fixed total n of demos, n/N per task (overrides demos_per_task)
 data_seed: 0
 dataset: null
 bc_batch_size: 1024

@@ -76,7 +76,7 @@ def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
         if t.dataset:
             demos, meta = bc.load_demos(t.dataset, spec.train.n_tasks)
         else:
-            counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks)
+            counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks, t.demos_total)
             policy_fn, params, expert = ev.oracle_expert(spec, spec.train)
             obs, actions = bc.record_expert(spec.env, policy_fn, params, spec.train, max(counts),
                                             jax.random.PRNGKey(t.data_seed))

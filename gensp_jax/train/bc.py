@@ -51,6 +51,7 @@ class BCConfig:
     batch_size: int = 0               # records per step; 0: the whole dataset (full batch)
     init_log_std: float = -1.0
     demos_per_task: object = 64       # an int, or a list of N ints (data-limited tasks)
+    demos_total: int = 0              # > 0: n demos split evenly, n/N per task (overrides demos_per_task)
     data_seed: int = 0
     dataset: object = None            # a demos .npz to load instead of generating
     max_consecutive_nonfinite: int = 10
@@ -62,6 +63,7 @@ class BCRLConfig(PPOConfig):
     alpha_start to alpha_end over the updates after `bc_pretrain_updates` BC-only updates."""
 
     demos_per_task: object = 64
+    demos_total: int = 0
     data_seed: int = 0
     dataset: object = None
     bc_batch_size: int = 1024
@@ -73,7 +75,14 @@ class BCRLConfig(PPOConfig):
 # ----------------------------------------------------------------------------- demonstrations
 
 
-def demos_counts(demos_per_task, n_tasks: int) -> list[int]:
+def demos_counts(demos_per_task, n_tasks: int, demos_total: int = 0) -> list[int]:
+    """Demonstrations per task `[N]`: `demos_total` > 0 splits a fixed total n evenly (n_i = n/N,
+    the lesson's fixed budget; N must divide it), else `demos_per_task` (an int or N ints)."""
+    if demos_total:
+        if demos_total < 0 or demos_total % n_tasks:
+            raise ValueError(f"trainer.demos_total: {demos_total} does not split evenly over n_tasks={n_tasks}; "
+                             f"use a positive multiple of {n_tasks} (or 0 to use demos_per_task)")
+        return [demos_total // n_tasks] * n_tasks
     counts = [int(demos_per_task)] * n_tasks if np.ndim(demos_per_task) == 0 else [int(c) for c in demos_per_task]
     if len(counts) != n_tasks or min(counts) <= 0:
         raise ValueError(f"trainer.demos_per_task: need a positive int or {n_tasks} positive ints, got {demos_per_task!r}")
