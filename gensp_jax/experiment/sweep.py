@@ -13,8 +13,9 @@ groups, and the plan says which keys split them. Behavior cloning on the full ba
 descriptor (or no) context pads N to the group's N_max and holds the demonstrations as flat
 records, so a sweep over N and seeds at a fixed total budget is one program.
 
-Resume: a point with a finished report.json is never redone; a group interrupted mid-way
-(SIGINT/SIGTERM) checkpoints its stacked state in `SWEEP_DIR/_groups/<id>/` and resumes there.
+Resume: a point with a finished report.json is never redone (the unfinished points of a group
+train as a program of their own); a group interrupted mid-way (SIGINT/SIGTERM) checkpoints
+its stacked state in `SWEEP_DIR/_groups/<id>/` (id: a hash of its points) and resumes there.
 """
 
 from __future__ import annotations
@@ -134,10 +135,13 @@ def point_name(overrides: Sequence[str]) -> str:
 
 def sweep_grid(overrides: Sequence[str]) -> tuple[list[str], dict[str, str], str]:
     """(plain overrides, grid {key: values}, experiment name) of a sweep command line: the
-    config's `hydra.sweeper.params`, updated by the command line's own sweep overrides."""
+    config's `hydra.sweeper.params`, less the keys the command line pins (`key=value`), plus
+    the command line's own sweeps (`key=a,b`), which replace the config's for the same key."""
     plain, cli_sweeps = split_overrides(overrides)
     base = _hydra_compose(plain, return_hydra_config=True)
     params = {str(k): str(v) for k, v in (base.hydra.sweeper.get("params") or {}).items()}
+    pinned = {o.split("=", 1)[0].lstrip("+~") for o in plain}
+    params = {k: v for k, v in params.items() if k not in pinned}  # `key=value` pins a swept key
     params.update(cli_sweeps)
     return plain, params, str(base.name)
 
@@ -329,13 +333,17 @@ def run_sweep(sweep_dir: str, overrides: Sequence[str], path: str = "auto", log=
     with run_mod.StopRequested().installed() as stop:
         for k, g in enumerate(groups):
             todo = [p for p in g.points if not is_finished(p)]
+            if len(todo) < len(g.points):
+                log(f"group {k + 1}/{len(groups)}: {len(g.points) - len(todo)} point(s) already finished, skipped")
             if not todo:
-                log(f"group {k + 1}/{len(groups)}: {len(g.points)} point(s) already finished, skipped")
                 continue
             if stop.signum is not None:
                 status = "interrupted"
                 break
-            log(f"group {k + 1}/{len(groups)} ({g.kind}): {len(todo)} of {len(g.points)} point(s) to do")
+            # Only the unfinished points train: a program of its own when some are done.
+            g = g if len(todo) == len(g.points) else dataclasses.replace(
+                g, points=todo, kind=g.kind if len(todo) > 1 else "single")
+            log(f"group {k + 1}/{len(groups)} ({g.kind}): {len(todo)} point(s) to train")
             if g.kind == "single":
                 status = _run_single(g.points[0], log)
             else:
@@ -493,10 +501,10 @@ def run_group(group: Group, sweep_dir: str, stop, log) -> str:
             m = jax.device_get(metrics)
             for i, (p, e) in enumerate(zip(group.points, exps)):
                 run_mod.append_metrics(p.run_dir, run_mod.chunk_metrics(step, _point_metrics(m, i, e.train_family.n_tasks)))
+            log(f"  group {group.gid}: update {step}/{cfg.trainer.updates}")
             last = c + 1 == n_chunks
             if stop.signum is not None or last or (c + 1) % cfg.run.checkpoint_every_chunks == 0:
                 ckpt.save(step, states, group_config)
-            log(f"  group {group.gid}: update {step}/{cfg.trainer.updates}")
             if stop.signum is not None and not last:
                 ckpt.close()
                 log(f"signal {stop.signum}: checkpointed group {group.gid} at update {step}")
