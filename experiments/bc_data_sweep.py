@@ -1,9 +1,12 @@
 """Behavior cloning vs the number of expert demonstrations per task (section 5 / issue 3).
 
-Trains `experiment=seed_lab trainer=bc` at n_i in {1, 4, 16, 64, 256} demonstrations per task
-(one run directory per point), then writes `OUT/bc_data_sweep.json` (per n: each population's
-mean return, regret and gap to the expert) and `OUT/bc_data_sweep.png` (gap vs n, log-log).
-The expert is the Riccati-optimal policy, so its return is the exact J*.
+A thin wrapper over the sweep machinery (`gensp_jax.experiment.sweep`): trains
+`experiment=seed_lab trainer=bc` at n_i in {1, 4, 16, 64, 256} demonstrations per task, one run
+directory per point (`OUT/trainer.demos_per_task=<n>/`; the task-id context ties the network
+to N and each n_i sets the padded data length, so each point is its own program), then writes
+`OUT/bc_data_sweep.json` (per n: each population's mean return, regret and gap to the expert)
+and `OUT/bc_data_sweep.png` (gap vs n, log-log). The expert is the Riccati-optimal policy, so
+its return is the exact J*. Rerunning resumes. `gensp-sweep-report OUT` gives the full study.
 
     python experiments/bc_data_sweep.py OUT [--n 1,4,16,64,256] [hydra overrides...]
 """
@@ -14,11 +17,7 @@ import argparse
 import json
 import os
 
-from omegaconf import OmegaConf
-
-from gensp_jax.experiment import cli
-from gensp_jax.experiment.config import validate
-from gensp_jax.experiment.run import train
+from gensp_jax.experiment import sweep
 
 
 def main():
@@ -27,13 +26,14 @@ def main():
     parser.add_argument("--n", default="1,4,16,64,256")
     parser.add_argument("overrides", nargs="*")
     args = parser.parse_args()
+    ns = [int(x) for x in args.n.split(",")]
+    overrides = ["experiment=seed_lab", "trainer=bc", f"trainer.demos_per_task={','.join(map(str, ns))}",
+                 "run.progress=false", "run.plots=false"] + args.overrides
+    sweep.run_sweep(args.out, overrides, log=print, report=False)
     rows = []
-    for n in [int(x) for x in args.n.split(",")]:
-        run_dir = os.path.join(args.out, f"n{n}")
-        cfg = cli.compose(["experiment=seed_lab", "trainer=bc", f"trainer.demos_per_task={n}",
-                           "run.progress=false", "run.plots=false", f"run_dir={run_dir}"] + args.overrides)
-        config = OmegaConf.to_container(cfg, resolve=True)
-        report = train(validate(config), config, log=lambda *a: None)
+    for n in ns:
+        with open(os.path.join(args.out, f"trainer.demos_per_task={n}", "report.json")) as f:
+            report = json.load(f)
         row = {"demos_per_task": n, "expert_mean": report["oracle_mean"]}
         for pop in ("generalist", "specialists"):
             p = report["populations"][pop]
@@ -50,7 +50,6 @@ def main():
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    ns = [r["demos_per_task"] for r in rows]
     for pop in ("generalist", "specialists"):
         ax.loglog(ns, [max(r[pop]["gap_to_expert_rel"], 1e-6) for r in rows], "o-", label=pop)
     ax.set_xlabel("expert demonstrations per task n_i")

@@ -9,6 +9,8 @@ Public API (shapes in each docstring):
 - oracles: `lqr` (Riccati, exact linear-policy returns, DARE, series gain), `linear_baselines`,
   `oracle_returns`.
 - evaluation: `task_returns`, `per_task_estimates`, `summarize`, `decomposition`.
+- sweeps in one program (`sweep_vmap`): `pad_family`, `flatten_demos`, `FlatDemos`,
+  `SweepValues`, `make_flat_bc`, `make_sweep_chunk`, `unit_returns`, `EvalUnits`.
 """
 
 from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
@@ -18,11 +20,14 @@ from gensp_jax.population import PopulationState, make_chunk, make_population, v
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
 from gensp_jax.train.base import Trainer, TrainState
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
+from gensp_jax.sweep_vmap import (EvalUnits, FlatDemos, SweepValues, flatten_demos, make_flat_bc, make_sweep_chunk,
+                                  pad_family, unit_returns)
 
 __all__ = [
     "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2",
     "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
     "make_population", "vmap_trainer", "Trainer", "TrainState", "DiffRolloutConfig",
     "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",
-    "per_task_estimates", "summarize", "task_returns",
+    "per_task_estimates", "summarize", "task_returns", "EvalUnits", "FlatDemos", "SweepValues",
+    "flatten_demos", "make_flat_bc", "make_sweep_chunk", "pad_family", "unit_returns",
 ]

@@ -283,7 +283,7 @@ def _flatten(d, prefix=""):
             yield f"{prefix}{k}", v
 
 
-def describe_plan(groups: Sequence[Group]) -> str:
+def describe_plan(groups: Sequence[Group], requested: str = "auto") -> str:
     """One line: which path the sweep takes and why."""
     n_points = sum(len(g.points) for g in groups)
     vm = [g for g in groups if g.kind != "single"]
@@ -291,6 +291,8 @@ def describe_plan(groups: Sequence[Group]) -> str:
         head = f"vmapped path: {n_points} points in ONE compiled program ({vm[0].kind}"
         head += f", N padded to {vm[0].n_max})" if vm[0].kind == "flat_bc" else ")"
         return head
+    if requested == "sequential":
+        return f"sequential path (requested): {n_points} points, one program each"
     if not vm:
         why = split_reasons(groups)
         return (f"sequential path: {n_points} points, one program each"
@@ -320,7 +322,7 @@ def run_sweep(sweep_dir: str, overrides: Sequence[str], path: str = "auto", log=
     points = make_points(sweep_dir, overrides)
     run_mod.enable_compilation_cache(points[0].cfg.run.compilation_cache)
     groups = plan(points, path)
-    line = describe_plan(groups)
+    line = describe_plan(groups, path)
     log(line)
     os.makedirs(sweep_dir, exist_ok=True)
     summary = {"overrides": list(overrides), "path": line, "requested_path": path,

@@ -36,7 +36,7 @@ def sweep_main(argv: list[str] | None = None) -> None:
         sweep_dir = args.dir or os.path.join("sweeps", sweep.sweep_grid(args.overrides)[2])
         if args.dry_run:
             groups = sweep.plan(sweep.make_points(sweep_dir, args.overrides), args.path)
-            print(sweep.describe_plan(groups))
+            print(sweep.describe_plan(groups, args.path))
             for g in groups:
                 print(f"  {g.kind:>7} {len(g.points):>3} point(s): {', '.join(p.name for p in g.points)}")
             return
