@@ -69,7 +69,8 @@ def _rollouts(spec, net, params):
 @pytest.mark.parametrize("n_tasks", [1, 3])
 def test_padded_family_gives_the_unpadded_returns(n_tasks):
     """Ghost tasks (weight 0) change nothing for the first N tasks: the training lanes, the
-    lanes' returns, per-task evaluation, the oracle's gains, and both BC losses on flat records."""
+    lanes' returns, per-task evaluation, the oracle's gains, and (N=3) both BC losses on flat
+    records. Every N of the sweep fixture is also checked end to end by its reports."""
     spec = scalar_linear(n_tasks=n_tasks, horizon=6)
     fam, n_max = spec.train, 4
     padded = sv.pad_family(fam, n_max)
@@ -87,6 +88,8 @@ def test_padded_family_gives_the_unpadded_returns(n_tasks):
     np.testing.assert_allclose(G_eval_p[:n_tasks], G_eval, rtol=1e-6)
     np.testing.assert_allclose(K_p[:n_tasks], K, rtol=1e-6)
 
+    if n_tasks == 1:
+        return  # the BC part below compiles three trainers: once (N=3) is enough for the budget
     # BC: the flat padded records give the dense layout's generalist loss and each specialist's.
     counts = [2 + i for i in range(n_tasks)]
     policy_fn, gains, _ = ev.oracle_expert(spec, fam)

@@ -25,12 +25,14 @@ def sweep_main(argv: list[str] | None = None) -> None:
     parser.add_argument("--path", default="auto", help="auto | sequential")
     parser.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     args = parser.parse_args(argv)
-    check_group_overrides(args.overrides)
     from gensp_jax.experiment import sweep
     from gensp_jax.experiment.checkpoint import NonFiniteState
     from gensp_jax.experiment.config import ConfigError
 
     try:
+        plain, sweeps = sweep.split_overrides(args.overrides)
+        swept = [o for key, grid in sweeps.items() for (o,) in sweep.expand_grid({key: grid})]
+        check_group_overrides(plain + swept)  # e.g. policy=film,nope: one line naming the option
         if args.path not in sweep.PATHS:
             raise ConfigError("--path", f"unknown {args.path!r}; allowed: {', '.join(sweep.PATHS)}")
         sweep_dir = args.dir or os.path.join("sweeps", sweep.sweep_grid(args.overrides)[2])

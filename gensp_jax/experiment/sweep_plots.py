@@ -67,7 +67,7 @@ def regret_vs_N(path, study):
         ax.set_title(f"fixed total budget n = {n:g} {study['points'][0]['budget_unit']}")
         ax.legend(fontsize=7)
     fig.suptitle(f"{study['points'][0]['family']} / {study['points'][0]['trainer']}: regret vs N "
-                 f"(geometric mean over seeds, band: 95% t-interval; fits on arithmetic means)", fontsize=10)
+                 f"\n(geometric mean over seeds, band: 95% t-interval; fits on arithmetic means)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -87,13 +87,18 @@ def regret_vs_n(path, study):
                 grid = np.geomspace(n.min(), n.max(), 50) if n.size > 1 else n
                 ax.plot(grid, fits[p]["C"] * feature(p, fits["d"], N, grid), "--", color=COLORS[p], lw=1,
                         label=f"fit {fits[p]['model']}")
+                q = study.get("problem2", {})
+                if "C" in q:  # with the approximation term: A_p + C sqrt(...), one C (problem 2)
+                    A = q["A_specialists" if p == "specialists" else "A_generalist"]
+                    ax.plot(grid, A + q["C"] * feature(p, fits["d"], N, grid), ":", color=COLORS[p], lw=1.5,
+                            label=f"fit A + C*sqrt(..) (joint R²={q['r2']:.2f})")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel(f"data budget n ({study['points'][0]['budget_unit']})")
         ax.set_ylabel("regret")
         ax.set_title(f"N = {N}" + ("" if n.size > 1 else " (one n in this sweep)"))
         ax.legend(fontsize=7)
-    fig.suptitle("regret vs data: fitted C sqrt(d/n) (generalist), C sqrt(dN/n) (specialists)", fontsize=10)
+    fig.suptitle("regret vs data:\nfitted C sqrt(d/n) (generalist), C sqrt(dN/n) (specialists)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
