@@ -13,6 +13,8 @@ Public API (shapes in each docstring):
   `Context`, `RouterConfig`, `route`, `export_policy` (ONNX / StableHLO with parity checks).
 - scale-out (`gensp_jax.sharding`): `MeshConfig`, `make_layout` -> `Layout` (the `tasks x
   episodes` mesh, state shardings, `jit_init` / `jit_chunk`), `LaneSharding`.
+- sweeps in one program (`sweep_vmap`): `pad_family`, `flatten_demos`, `FlatDemos`,
+  `SweepValues`, `make_flat_bc`, `make_sweep_chunk`, `unit_returns`, `EvalUnits`.
 """
 
 from gensp_jax.deploy import Context, RouterConfig, TaskPolicy, export_policy, route
@@ -24,6 +26,8 @@ from gensp_jax.sharding import LaneSharding, Layout, MeshConfig, make_layout
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
 from gensp_jax.train.base import Trainer, TrainState
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
+from gensp_jax.sweep_vmap import (EvalUnits, FlatDemos, SweepValues, flatten_demos, make_flat_bc, make_sweep_chunk,
+                                  pad_family, unit_returns)
 
 __all__ = [
     "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2",
@@ -33,4 +37,6 @@ __all__ = [
     "per_task_estimates", "summarize", "task_returns", "Context", "RouterConfig", "TaskPolicy",
     "export_policy", "route",
     "LaneSharding", "Layout", "MeshConfig", "make_layout",
+    "EvalUnits", "FlatDemos", "SweepValues", "flatten_demos", "make_flat_bc", "make_sweep_chunk",
+    "pad_family", "unit_returns",
 ]

@@ -86,7 +86,7 @@ def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
         if t.dataset:
             demos, meta = bc.load_demos(t.dataset, spec.train.n_tasks)
         else:
-            counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks)
+            counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks, t.demos_total)
             if t.expert_run:
                 policy_fn, params, expert, record_family = specialist_expert(t.expert_run, spec)
             else:
