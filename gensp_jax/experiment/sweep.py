@@ -386,7 +386,8 @@ def build_group(group: Group) -> list:
         specs.append(FAMILIES[p.cfg.family](**p.cfg.family_kwargs))
     demos = [None] * len(specs)
     cfg0 = group.points[0].cfg
-    if cfg0.trainer_name in ("bc", "bc_rl") and not any(p.cfg.trainer.dataset for p in group.points):
+    if cfg0.trainer_name in ("bc", "bc_rl") and not any(p.cfg.trainer.dataset or p.cfg.trainer.expert_run
+                                                         for p in group.points):
         demos = record_group_demos(group, specs)
     exps = []
     for p, spec, d in zip(group.points, specs, demos):
