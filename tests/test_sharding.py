@@ -78,7 +78,9 @@ class Trained:
         return self.layout.put(host, self.layout.state_shardings(self.abstract))
 
 
-@pytest.fixture(scope="module", params=list(TRAINERS))
+# PPO's sharded path (lanes, per-step keys, minibatch axis) costs ~25 s of compiles on a 2-core
+# CPU: it runs under `-m slow`; the default suite checks the diffrollout trainer.
+@pytest.fixture(scope="module", params=["diffrollout", pytest.param("ppo", marks=pytest.mark.slow)])
 def trained(request, cache_dir):
     algo = request.param
     return algo, {m: Trained(TINY + TRAINERS[algo] + o, cache_dir, COMPILER_OPTIONS[algo, m]) for m, o in MESHES.items()}
