@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
-import time
 
 DEFAULT_CONFIGS = ["diffrollout:trainer=diffrollout", "ppo:trainer=ppo,trainer.minibatches=4"]
 
@@ -77,18 +75,10 @@ def bench(overrides: list[str], updates: int, repeats: int) -> dict:
     family = layout.put(exp.train_family)
     abstract = exp.abstract_state()
     state = layout.jit_init(exp.trainer.init, abstract)(layout.put(jax.random.PRNGKey(cfg.seed)), family)
-    t0 = time.perf_counter()
-    chunk = layout.jit_chunk(make_chunk(exp.trainer, updates), abstract).lower(state, family).compile()
-    compile_s = time.perf_counter() - t0
-    state, _ = chunk(state, family)
-    jax.block_until_ready(state)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state, _ = chunk(state, family)
-        jax.block_until_ready(state)
-        times.append(time.perf_counter() - t0)
-    t = statistics.median(times)
+    from timing import time_chunk  # main() put benchmarks/ on the path (after setting XLA_FLAGS)
+
+    timing = time_chunk(layout.jit_chunk(make_chunk(exp.trainer, updates), abstract), state, family, repeats)
+    compile_s, times, t = timing["compile_s"], timing["times_s"], timing["seconds_per_call"]
     budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
     steps = budget["env_steps_total"] // cfg.trainer.updates * updates
     return {"family": exp.spec.name, "trainer": cfg.trainer_name, "n_tasks": exp.spec.train.n_tasks,

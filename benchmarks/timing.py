@@ -14,8 +14,14 @@ from gensp_jax import make_chunk
 def time_population(pop, family, updates: int, repeats: int, seed: int = 0) -> dict:
     """-> {"compile_s", "seconds_per_call" (median), "times_s"} for `updates` updates a call."""
     state = jax.jit(pop.init)(jax.random.PRNGKey(seed), family)
+    return time_chunk(jax.jit(make_chunk(pop, updates), donate_argnums=0), state, family, repeats)
+
+
+def time_chunk(jitted_chunk, state, family, repeats: int) -> dict:
+    """Compile `jitted_chunk(state, family)` ahead of time, warm up once, time `repeats` calls:
+    -> {"compile_s", "seconds_per_call" (median), "times_s"}."""
     t0 = time.perf_counter()
-    chunk = jax.jit(make_chunk(pop, updates), donate_argnums=0).lower(state, family).compile()
+    chunk = jitted_chunk.lower(state, family).compile()
     compile_s = time.perf_counter() - t0
     state, _ = chunk(state, family)  # warm-up
     jax.block_until_ready(state)

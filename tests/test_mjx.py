@@ -5,7 +5,6 @@ CPU compile of MJX programs is expensive, so every family compiles ONE rollout f
 one value_and_grad.
 """
 
-import functools
 
 import jax
 import jax.numpy as jnp

@@ -359,7 +359,6 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     The report carries `"status": "interrupted"` if a signal stopped the run early.
     """
     t_start = time.perf_counter()
-    run_dir = cfg.run_dir
     enable_compilation_cache(cfg.run.compilation_cache)
     sharding.initialize_distributed(cfg.mesh)  # several hosts: before anything touches the devices
     from gensp_jax.experiment.plots import PlotWorker

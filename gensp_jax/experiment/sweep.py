@@ -29,7 +29,6 @@ import time
 from typing import Mapping, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gensp_jax import evaluate as ev

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
     MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks, uniform,
 )
@@ -75,7 +76,7 @@ def cartpole(
     n_tasks: int = 8, pole_length: tuple = (0.5, 1.5), pole_mass: tuple = (0.05, 0.5),
     cart_mass: tuple = (0.5, 2.0), start: str = "up", horizon: int = 100, gamma: float = 0.99,
     frame_skip: int = 4, seed: int = 0, tasks=None, heldout_tasks=None, n_heldout: int = 8,
-) -> "FamilySpec":
+) -> FamilySpec:
     """N cart-poles with (pole_length, pole_mass, cart_mass) drawn uniformly from the ranges;
     `tasks` / `heldout_tasks` (rows of those three) override the draws. Descriptor: the three."""
     if start not in STARTS:

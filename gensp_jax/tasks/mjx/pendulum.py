@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
     MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks, uniform,
 )
@@ -79,7 +80,7 @@ def pendulum(
     n_tasks: int = 8, mass: tuple = (0.5, 1.5), length: tuple = (0.5, 1.5), damping: tuple = (0.0, 0.2),
     start: str = "down", horizon: int = 100, gamma: float = 0.99, frame_skip: int = 4, seed: int = 0,
     tasks=None, heldout_tasks=None, n_heldout: int = 8,
-) -> "FamilySpec":
+) -> FamilySpec:
     """N pendulums with (mass, length, damping) drawn uniformly from the ranges (`seed`);
     `tasks` (rows [mass, length, damping]) overrides the draw, `heldout_tasks` the held-out
     draw (`n_heldout` tasks from the same ranges, seed + 1). Descriptor: [mass, length, damping]."""

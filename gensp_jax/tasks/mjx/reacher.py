@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
     MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, sample_tasks, uniform,
 )
@@ -126,7 +127,7 @@ def reacher(
     n_tasks: int = 8, n_links: int = 2, lengths: tuple = (0.6, 1.0), masses: tuple = (0.5, 1.5),
     target_radius: tuple = (0.3, 0.85), horizon: int = 50, gamma: float = 0.99, frame_skip: int = 4,
     seed: int = 0, tasks=None, heldout_tasks=None, n_heldout: int = 8,
-) -> "FamilySpec":
+) -> FamilySpec:
     """N k-link reachers: lengths and masses per link uniform in the ranges, a target per task
     (see `reacher_raw`); `tasks` / `heldout_tasks` rows [lengths, masses, target_x, target_y]
     override the draws. Descriptor: those 2 k + 2 numbers."""
