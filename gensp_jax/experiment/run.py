@@ -462,7 +462,10 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, fam
     report = evaluate_populations(exp, state, "train", program=program.result())
     report.update(status=status, step=step, budget=budget, trainer=cfg.trainer_name, timing=timing)
     if cfg.run.plots and primary:
-        plotter.submit(cfg.run_dir, report, read_metrics(cfg.run_dir))
+        try:
+            plotter.submit(cfg.run_dir, report, read_metrics(cfg.run_dir))
+        except RuntimeError as e:  # a broken plot must not cost the report
+            log(f"warning: {e}")
     return report
 
 
