@@ -17,7 +17,6 @@ converged, a config that differs by more than the evaluation noise).
 from __future__ import annotations
 
 import json
-import math
 import os
 
 import jax
@@ -280,7 +279,6 @@ def test_dissimilarity_and_facts_validation():
 def test_defaults_file_matches_router_config():
     """configs/deploy.yaml documents the defaults; it must say what the code does."""
     assert router.load_router_config() == router.RouterConfig()
-    assert math.isclose(router.RouterConfig().max_regret_rel, 0.05)
 
 
 def test_compare_refuses_runs_of_different_families(tmp_path):

@@ -213,8 +213,8 @@ def route(gen: Estimate, spec: Estimate, ts: TaskSet, descriptor: np.ndarray, fa
     plan = Estimate(J=np.where(use_spec, spec.J, gen.J),
                     replicates=np.where(use_spec[None], spec.replicates, gen.replicates))
     kind = "specialists" if use_spec.all() else ("hybrid" if use_spec.any() else "generalist")
-    summary = {name: {k: describe(e, ts, c)[k] for k in ("mean", "worst", "q10")}
-               for name, e in (("plan", plan), ("generalist", gen), ("specialists", spec))}
+    described = {name: describe(e, ts, c) for name, e in (("plan", plan), ("generalist", gen), ("specialists", spec))}
+    summary = {name: {k: d[k] for k in ("mean", "worst", "q10")} for name, d in described.items()}
     return {"plan": kind, "summary": plan_sentence(kind, tasks), "use_specialist": use_spec.tolist(),
             "tasks": tasks, "expected": summary,
             "thresholds": {k: getattr(cfg, k) for k in ("max_regret_rel", "min_specialist_data",

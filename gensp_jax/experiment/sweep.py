@@ -599,7 +599,7 @@ def split_report(exp, split: str, G_gen, G_spec, G_opt, J_opt, linear: bool) -> 
         est = lambda G: ev.per_task_estimates(G, G_opt, J_opt)
     elif hasattr(env, "optimal_return"):
         oracle_kind, est = "exact", ev.per_task_estimates
-        J_opt = np.asarray(jax.jit(jax.vmap(env.optimal_return))(family.params), np.float64)
+        J_opt = np.asarray(jax.vmap(env.optimal_return)(family.params), np.float64)  # as run.py: no new jit per point
     else:
         oracle_kind, est = "best_specialist", ev.per_task_estimates
         J_opt = est(G_spec)[0]

@@ -46,62 +46,68 @@ def _pick(values, k=4):
     return [values[i] for i in idx]
 
 
-def regret_vs_N(path, study):
+def _regret_panels(study, x: str, panel: str):
+    """One panel per value of `panel` ("N" or "n", up to 4 picked), each with both populations'
+    regret against `x` (bands over seeds) -> (plt, fig, [(ax, panel value, x values)])."""
     plt = _plt()
-    cells, fits = study["cells"], study.get("fits", {})
-    ns = _pick([c["n"] for c in cells])
-    fig, axes = plt.subplots(1, len(ns), figsize=(4.6 * len(ns), 4), dpi=100, squeeze=False)
-    for ax, n in zip(axes[0], ns):
-        sel = sorted((c for c in cells if c["n"] == n), key=lambda c: c["N"])
-        N = np.array([c["N"] for c in sel], float)
+    cells = study["cells"]
+    values = _pick([c[panel] for c in cells])
+    fig, axes = plt.subplots(1, len(values), figsize=(4.6 * len(values), 4), dpi=100, squeeze=False)
+    panels = []
+    for ax, v in zip(axes[0], values):
+        sel = sorted((c for c in cells if c[panel] == v), key=lambda c: c[x])
+        xs = np.array([c[x] for c in sel], float)
         for p in POPS:
-            _band(ax, N, [c[p]["regret"] for c in sel], COLORS[p], p)
+            _band(ax, xs, [c[p]["regret"] for c in sel], COLORS[p], p)
+        ax.set_yscale("log")
+        panels.append((ax, v, xs))
+    return plt, fig, panels
+
+
+def _save(plt, fig, path, title):
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def regret_vs_N(path, study):
+    fits, unit = study.get("fits", {}), study["points"][0]["budget_unit"]
+    plt, fig, panels = _regret_panels(study, "N", "n")
+    for ax, n, N in panels:
+        for p in POPS:
             if p in fits:
                 grid = np.geomspace(N.min(), N.max(), 50)
                 ax.plot(grid, fits[p]["C"] * feature(p, fits["d"], grid, n), "--", color=COLORS[p], lw=1,
                         label=f"{fits[p]['model']}, C={fits[p]['C']:.2g} (R²={fits[p]['r2']:.2f})")
         ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
         ax.set_xlabel("number of tasks N")
         ax.set_ylabel("regret J*_spec - J (mean over tasks)")
-        ax.set_title(f"fixed total budget n = {n:g} {study['points'][0]['budget_unit']}")
+        ax.set_title(f"fixed total budget n = {n:g} {unit}")
         ax.legend(fontsize=7)
-    fig.suptitle(f"{study['points'][0]['family']} / {study['points'][0]['trainer']}: regret vs N "
-                 f"\n(geometric mean over seeds, band: 95% t-interval; fits on arithmetic means)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path, f"{study['points'][0]['family']} / {study['points'][0]['trainer']}: regret vs N "
+          f"\n(geometric mean over seeds, band: 95% t-interval; fits on arithmetic means)")
 
 
 def regret_vs_n(path, study):
-    plt = _plt()
-    cells, fits = study["cells"], study.get("fits", {})
-    Ns = _pick([c["N"] for c in cells])
-    fig, axes = plt.subplots(1, len(Ns), figsize=(4.6 * len(Ns), 4), dpi=100, squeeze=False)
-    for ax, N in zip(axes[0], Ns):
-        sel = sorted((c for c in cells if c["N"] == N), key=lambda c: c["n"])
-        n = np.array([c["n"] for c in sel], float)
+    fits, q = study.get("fits", {}), study.get("problem2", {})
+    plt, fig, panels = _regret_panels(study, "n", "N")
+    for ax, N, n in panels:
+        grid = np.geomspace(n.min(), n.max(), 50) if n.size > 1 else n
         for p in POPS:
-            _band(ax, n, [c[p]["regret"] for c in sel], COLORS[p], p)
             if p in fits:
-                grid = np.geomspace(n.min(), n.max(), 50) if n.size > 1 else n
                 ax.plot(grid, fits[p]["C"] * feature(p, fits["d"], N, grid), "--", color=COLORS[p], lw=1,
                         label=f"fit {fits[p]['model']}")
-                q = study.get("problem2", {})
                 if "C" in q:  # with the approximation term: A_p + C sqrt(...), one C (problem 2)
                     A = q["A_specialists" if p == "specialists" else "A_generalist"]
                     ax.plot(grid, A + q["C"] * feature(p, fits["d"], N, grid), ":", color=COLORS[p], lw=1.5,
                             label=f"fit A + C*sqrt(..) (joint R²={q['r2']:.2f})")
         ax.set_xscale("log")
-        ax.set_yscale("log")
         ax.set_xlabel(f"data budget n ({study['points'][0]['budget_unit']})")
         ax.set_ylabel("regret")
         ax.set_title(f"N = {N}" + ("" if n.size > 1 else " (one n in this sweep)"))
         ax.legend(fontsize=7)
-    fig.suptitle("regret vs data:\nfitted C sqrt(d/n) (generalist), C sqrt(dN/n) (specialists)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path, "regret vs data:\nfitted C sqrt(d/n) (generalist), C sqrt(dN/n) (specialists)")
 
 
 def worst_vs_mean(path, study):
@@ -125,11 +131,8 @@ def worst_vs_mean(path, study):
         ax.set_title(f"regret of the {title}")
         ax.legend(fontsize=7)
     p5 = study["problem5"]
-    fig.suptitle(f"problem 5: generalist better on the mean, worse on the worst task at "
-                 f"{len(p5['generalist_better_mean_worse_worst'])}/{p5['n_points']} points", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path, f"problem 5: generalist better on the mean, worse on the worst task at "
+          f"{len(p5['generalist_better_mean_worse_worst'])}/{p5['n_points']} points")
 
 
 def heldout_vs_param(path, study):
@@ -159,10 +162,7 @@ def heldout_vs_param(path, study):
         ax.set_ylabel(f"held-out regret vs {'J* (' + ref + ')' if ref != 'best_specialist' else 'nearest specialist'}")
         ax.set_title(f"N = {N}, n = {n_best:g}")
         ax.legend(fontsize=7)
-    fig.suptitle("held-out tasks: interpolation (shaded) and extrapolation", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    _save(plt, fig, path, "held-out tasks: interpolation (shaded) and extrapolation")
     return True
 
 
