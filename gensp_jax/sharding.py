@@ -90,9 +90,7 @@ def initialize_distributed(cfg: MeshConfig) -> None:
     JAX call touches the devices); a no-op on one host."""
     if not cfg.distributed:
         return
-    from jax._src import distributed  # the documented entry point, `jax.distributed`, has no "is on?"
-
-    if distributed.global_state.client is not None:
+    if jax.distributed.is_initialized():
         return
     jax.distributed.initialize(coordinator_address=cfg.coordinator_address,
                                num_processes=cfg.num_processes, process_id=cfg.process_id)

@@ -301,7 +301,7 @@ class Collector:
 
 def lane_act_mask(family: TaskFamily, tasks):
     """`[L, act_dim]` action mask of lanes playing `tasks [L]`, or None (one embodiment)."""
-    mask = getattr(family, "act_mask", None)
+    mask = family.act_mask
     return None if mask is None else jnp.asarray(mask, jnp.float32)[tasks]
 
 

@@ -179,16 +179,6 @@ class MJXEnv:
         reward, _ = self.reward(task, nxt, ctrl)
         return nxt, jnp.where(alive, reward, 0.0), ~alive
 
-    def reward_terms(self, task, state: PhysState, action) -> dict:
-        """The named reward terms of one step from `state` (for logging and tests)."""
-        nxt, _, _ = self.step(None, task, state, action)
-        return self.reward(task, nxt, jnp.tanh(action))[1]
-
-
-def angle_obs(q: jax.Array) -> jax.Array:
-    """`[2 k]` (cos q, sin q) of hinge angles `q [k]`: continuous across the +-pi wrap."""
-    return jnp.concatenate([jnp.cos(q), jnp.sin(q)])
-
 
 def uniform(key, low, high, shape=()) -> jax.Array:
     return jax.random.uniform(key, shape, minval=low, maxval=high)
