@@ -35,33 +35,37 @@ import numpy as np
 
 from gensp_jax import PolicyConfig, make_chunk, make_population
 from gensp_jax.tasks import FAMILIES
+from gensp_jax.tasks.embodiment import task_slice
+from gensp_jax.train.rollout import lane_groups, lane_tasks
 from gensp_jax.train.ppo import PPOConfig, make_ppo
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
-def lane_params(family, lanes: int):
-    idx = jnp.arange(lanes) % family.n_tasks
-    return jax.tree.map(lambda p: jnp.asarray(p)[idx], family.params)
-
-
 def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
+    """A family of several embodiments (`reacher_multi`) steps each arm's lanes as its own batch."""
     spec = FAMILIES[name](n_tasks=8)
-    env = spec.env
+    env, family = spec.env, spec.train
+    groups = lane_groups(env, family, lanes)
 
     def run(keys, tasks):
-        def one(key, task):
-            state = env.reset(key, task)
+        def one(env_g):
+            def episode(key, task):
+                state = env_g.reset(key, task)
 
-            def step(s, k):
-                s, r, _ = env.step(k, task, s, jax.random.normal(k, (env.act_dim,)))
-                return s, r
+                def step(s, k):
+                    s, r, _ = env_g.step(k, task, s, jax.random.normal(k, (env_g.act_dim,)))
+                    return s, r
 
-            return jnp.sum(jax.lax.scan(step, state, jax.random.split(key, steps))[1])
+                return jnp.sum(jax.lax.scan(step, state, jax.random.split(key, steps))[1])
+            return episode
 
-        return jax.vmap(one)(keys, tasks)
+        return jnp.concatenate([jax.vmap(one(g.env))(keys[g.lane_start:g.lane_stop],
+                                                     task_slice(tasks, g.lane_start, g.lane_stop)) for g in groups])
 
-    keys, tasks = jax.random.split(jax.random.PRNGKey(0), lanes), lane_params(spec.train, lanes)
+    idx = lane_tasks(None, family, lanes, "stratified", env)
+    tasks = jax.tree.map(lambda p: jnp.asarray(p)[idx], family.params)
+    keys = jax.random.split(jax.random.PRNGKey(0), lanes)
     t0 = time.perf_counter()
     f = jax.jit(run).lower(keys, tasks).compile()
     compile_s = time.perf_counter() - t0
@@ -72,7 +76,7 @@ def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
         jax.block_until_ready(f(keys, tasks))
         times.append(time.perf_counter() - t0)
     t = statistics.median(times)
-    frame_skip = getattr(env, "frame_skip", 1)
+    frame_skip = getattr(getattr(groups[0].env, "inner", groups[0].env), "frame_skip", 1)
     return {"family": name, "lanes": lanes, "steps": steps, "compile_s": compile_s,
             "env_steps_per_s": lanes * steps / t, "physics_steps_per_s": lanes * steps * frame_skip / t}
 
@@ -163,7 +167,7 @@ def write(name: str, payload: dict, out: str):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--families", default="pendulum,cartpole,reacher,hopper")
+    p.add_argument("--families", default="pendulum,cartpole,reacher,reacher_multi,hopper")
     p.add_argument("--lanes", default="4096,32768")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--repeats", type=int, default=3)

@@ -17,6 +17,7 @@ import numpy as np
 
 from gensp_jax.oracles import lqr
 from gensp_jax.tasks.base import Env, TaskFamily
+from gensp_jax.tasks.embodiment import concat_groups, embodiment_groups, task_slice
 from gensp_jax.train.rollout import episode_return
 
 # policy_fn(params, obs, task_id, descriptor, t) -> action
@@ -28,19 +29,25 @@ def task_returns(env: Env, policy_fn: PolicyFn, params, family: TaskFamily, key:
     """Returns `[N, n_episodes]`; task i's episodes use keys split from fold_in(key, i).
 
     per_task_params: params lead with `[N]` (specialists, per-task gains) instead of being
-    shared by all tasks (generalist).
+    shared by all tasks (generalist). Each embodiment group (`tasks.embodiment`) is its own
+    vmapped batch.
     """
     n = family.n_tasks
     keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i), n_episodes))(jnp.arange(n))
 
-    def one_task(p, task, tid, desc, task_keys):
-        act = lambda obs, tid_, desc_, t: policy_fn(p, obs, tid_, desc_, t)
-        run = lambda k: episode_return(env, act, task, tid, desc, k)
-        return jax.vmap(run)(task_keys)
+    def group_returns(g):
+        def one_task(p, task, tid, desc, task_keys):
+            act = lambda obs, tid_, desc_, t: policy_fn(p, obs, tid_, desc_, t)
+            run = lambda k: episode_return(g.env, act, task, tid, desc, k)
+            return jax.vmap(run)(task_keys)
 
-    in_p = 0 if per_task_params else None
-    return jax.vmap(one_task, in_axes=(in_p, 0, 0, 0, 0))(
-        params, family.params, family.task_ids, family.descriptor, keys)
+        part = lambda tree: task_slice(tree, g.start, g.stop)
+        in_p = 0 if per_task_params else None
+        return jax.vmap(one_task, in_axes=(in_p, 0, 0, 0, 0))(
+            part(params) if per_task_params else params, part(family.params), part(family.task_ids),
+            part(family.descriptor), part(keys))
+
+    return concat_groups([group_returns(g) for g in embodiment_groups(env, family)])
 
 
 def trainer_policy_fn(act) -> PolicyFn:
@@ -106,6 +113,25 @@ def decomposition(weights, oracle_J, J_spec, J_gen) -> dict:
         "optimization_error_specialists": float(w @ (np.asarray(oracle_J) - np.asarray(J_spec))),
         "generalist_vs_specialists": float(w @ (np.asarray(J_spec) - np.asarray(J_gen))),
     }
+
+
+def embodiment_summaries(names, bounds, weights, oracle_J, J_gen, J_spec) -> list[dict]:
+    """Per embodiment group (`names [G]`, task `bounds [(start, stop)]`): the rho-weighted mean
+    return of the generalist and of the specialists over its tasks (rho renormalized within the
+    group), the oracle's, their regrets and the generalist's gap to the specialists relative to
+    |specialists|: the report's answer to "does one generalist solve every embodiment?"."""
+    out = []
+    for name, (a, b) in zip(names, bounds):
+        if b <= a:
+            continue
+        w = np.asarray(weights, np.float64)[a:b]
+        w = w / w.sum()
+        m = lambda J: float(w @ np.asarray(J, np.float64)[a:b])
+        gen, spec, opt = m(J_gen), m(J_spec), m(oracle_J)
+        out.append({"embodiment": name, "tasks": list(range(a, b)), "generalist_mean": gen, "specialists_mean": spec,
+                    "oracle_mean": opt, "generalist_regret": opt - gen, "specialists_regret": opt - spec,
+                    "generalist_vs_specialists_rel": (spec - gen) / max(abs(spec), 1e-12)})
+    return out
 
 
 def oracle_expert(spec, family: TaskFamily):

@@ -11,6 +11,7 @@ import jax
 from flax import struct
 
 from gensp_jax.tasks.base import TaskFamily
+from gensp_jax.tasks.embodiment import concat_groups, task_slice
 from gensp_jax.train.base import Trainer, TrainState
 
 POPULATIONS = ("generalist", "specialists")
@@ -33,24 +34,39 @@ def vmap_trainer(trainer: Trainer, spmd_axis_name: str | None = None) -> Trainer
     return Trainer(init=vmap(trainer.init), update=vmap(trainer.update), act=trainer.act)
 
 
-def make_population(generalist: Trainer, specialist: Trainer, spmd_axis_name: str | None = None) -> Trainer:
+def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None = None) -> Trainer:
     """One `Trainer` over a `PopulationState`: both populations advance one update per call.
 
     `init(key, family)` splits the key into the generalist's and N specialists' keys;
     `update(state, family)` returns metrics `{"generalist": {...}, "specialists": {... [N]}}`.
+    specialist: one specialist's `Trainer`, or for a family of several embodiments one per
+    embodiment (`tasks.embodiment`): each group's specialists are that trainer vmapped over the
+    group's tasks, all groups in the same program, their states stacked on one `[N]` axis.
     spmd_axis_name: see `vmap_trainer`.
     """
-    specialists = vmap_trainer(specialist, spmd_axis_name)
+    per_group = (specialist,) if isinstance(specialist, Trainer) else tuple(specialist)
+    vmapped = tuple(vmap_trainer(t, spmd_axis_name) for t in per_group)
+
+    def groups(family: TaskFamily):
+        bounds = family.group_bounds()
+        if len(bounds) != len(vmapped):
+            raise ValueError(f"family: {len(bounds)} embodiment groups need as many specialist trainers, "
+                             f"got {len(vmapped)}")
+        return [(vmapped[g], a, b) for g, (a, b) in enumerate(bounds) if b > a]
 
     def init(key, family: TaskFamily) -> PopulationState:
         key_gen, key_spec = jax.random.split(key)
         keys_spec = jax.random.split(key_spec, family.n_tasks)
-        return PopulationState(generalist=generalist.init(key_gen, family),
-                               specialists=specialists.init(keys_spec, family.singletons()))
+        singles = family.singletons()
+        spec = concat_groups([t.init(keys_spec[a:b], task_slice(singles, a, b)) for t, a, b in groups(family)])
+        return PopulationState(generalist=generalist.init(key_gen, family), specialists=spec)
 
     def update(state: PopulationState, family: TaskFamily):
         gen, gen_metrics = generalist.update(state.generalist, family)
-        spec, spec_metrics = specialists.update(state.specialists, family.singletons())
+        singles = family.singletons()
+        parts = [t.update(task_slice(state.specialists, a, b), task_slice(singles, a, b))
+                 for t, a, b in groups(family)]
+        spec, spec_metrics = concat_groups([p[0] for p in parts]), concat_groups([p[1] for p in parts])
         return (PopulationState(generalist=gen, specialists=spec),
                 {"generalist": gen_metrics, "specialists": spec_metrics})
 

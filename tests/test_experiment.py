@@ -182,7 +182,7 @@ def test_config_groups_cover_all_files():
 
 
 BAD = [
-    (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, pendulum, reacher, scalar_linear"),
+    (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, pendulum, reacher, reacher_multi, scalar_linear"),
     (["policy=nope"], "policy: unknown 'nope'"),
     (["trainer=nope"], "trainer: unknown 'nope'"),
     (["family.n_tasks=0"], "family.n_tasks: must be a positive integer"),

@@ -13,7 +13,8 @@ import pytest
 
 from gensp_jax.experiment.config import ConfigError, validate
 from gensp_jax.tasks import FAMILIES
-from gensp_jax.tasks.mjx import cartpole, pendulum, reacher
+from gensp_jax.tasks.embodiment import embodiment_groups, task_slice
+from gensp_jax.tasks.mjx import cartpole, pendulum, reacher, reacher_multi
 from gensp_jax.tasks.mjx.base import mjx_module
 from gensp_jax.tasks.mjx.reacher import fingertip
 
@@ -38,11 +39,6 @@ def rollout(env, steps):
     return jax.jit(jax.vmap(one))
 
 
-def stack_tasks(spec, rows):
-    """Lane params from explicit raw rows through the family's own builder."""
-    return jax.tree.map(jnp.asarray, spec.train.params) if rows is None else rows
-
-
 @pytest.fixture(scope="module")
 def pend():
     """A 4-task pendulum with zero damping and lengths 0.5..1.5 (and one damped task), its
@@ -53,33 +49,60 @@ def pend():
 
 @pytest.fixture(scope="module")
 def small_families():
-    """Cart-pole and 2- and 3-link reachers, N=2, 10-step rollouts compiled once each."""
-    specs = [cartpole(n_tasks=2, horizon=5, frame_skip=1), reacher(n_tasks=2, horizon=5, frame_skip=1),
-             reacher(n_tasks=2, n_links=3, horizon=5, frame_skip=1)]
-    return [(s, rollout(s.env, s.env.horizon)) for s in specs]
+    """(label, env, lane params, rollout compiled once) of cart-pole, the 2-link reacher and the
+    two arms of the multi-embodiment reacher (its 2-link and 3-link groups, each its own padded
+    env and batch), N=2 per env, 5-step rollouts."""
+    multi = reacher_multi(n_tasks=4, horizon=5, frame_skip=1, n_heldout=2)
+    entries = [(s.name, s.env, s.train.params) for s in (cartpole(n_tasks=2, horizon=5, frame_skip=1),
+                                                         reacher(n_tasks=2, horizon=5, frame_skip=1))]
+    entries += [(f"reacher_multi/{g.env.name}", g.env, task_slice(multi.train.params, g.start, g.stop))
+                for g in embodiment_groups(multi.env, multi.train)]
+    return [(label, env, jax.tree.map(jnp.asarray, params), rollout(env, env.horizon))
+            for label, env, params in entries]
 
 
 def test_registered_physics_families_validate():
-    for name in ("pendulum", "cartpole", "reacher"):
+    for name, n in (("pendulum", 3), ("cartpole", 3), ("reacher", 3), ("reacher_multi", 4)):
         assert name in FAMILIES
-        spec = FAMILIES[name](n_tasks=3)
+        spec = FAMILIES[name](n_tasks=n)
         fam = spec.train
-        assert fam.descriptor.shape == (3, len(fam.descriptor_names))
-        assert np.all(np.isfinite(fam.descriptor)) and spec.heldout.task_ids.max() < 3
+        assert fam.descriptor.shape == (n, len(fam.descriptor_names))
+        assert np.all(np.isfinite(fam.descriptor)) and spec.heldout.task_ids.max() < n
+    multi = FAMILIES["reacher_multi"](n_tasks=4, n_heldout=4)
+    assert multi.train.groups == (2, 2) and multi.heldout.groups == (2, 2)
+    # Held-out tasks fall back to a specialist of their own arm.
+    assert list(multi.heldout.task_ids[:2] // 2) == [0, 0] and list(multi.heldout.task_ids[2:] // 2) == [1, 1]
+    np.testing.assert_array_equal(multi.train.act_mask, [[1, 1, 0], [1, 1, 0], [1, 1, 1], [1, 1, 1]])
 
 
 def test_families_reset_and_step_under_jit_vmap(pend, small_families):
     """Every family: finite observations of the declared shape, finite rewards, no termination."""
-    for spec, run in [pend] + small_families:
-        env, n = spec.env, spec.train.n_tasks
-        steps = STEPS if spec.name == "pendulum" else env.horizon
+    pend_spec, pend_run = pend
+    entries = [("pendulum", pend_spec.env, jax.tree.map(jnp.asarray, pend_spec.train.params), pend_run)]
+    for label, env, params, run in entries + small_families:
+        n = jax.tree.leaves(params)[0].shape[0]
+        steps = STEPS if label == "pendulum" else env.horizon
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         actions = jax.random.normal(jax.random.PRNGKey(1), (n, steps, env.act_dim))
-        obs, r, d, _ = run(keys, jax.tree.map(jnp.asarray, spec.train.params), actions)
-        assert obs.shape == (n, steps + 1, env.obs_dim), spec.name
+        obs, r, d, _ = run(keys, params, actions)
+        assert obs.shape == (n, steps + 1, env.obs_dim), label
         assert r.shape == d.shape == (n, steps)
-        assert bool(jnp.all(jnp.isfinite(obs))) and bool(jnp.all(jnp.isfinite(r))), spec.name
-        assert not bool(jnp.any(d)), spec.name
+        assert bool(jnp.all(jnp.isfinite(obs))) and bool(jnp.all(jnp.isfinite(r))), label
+        assert not bool(jnp.any(d)), label
+        if hasattr(env, "obs_mask"):  # a padded arm: nothing outside its own slots
+            assert bool(jnp.all(obs[..., env.obs_mask == 0] == 0.0)), label
+
+
+def test_masked_action_dims_have_no_effect_on_physics(small_families):
+    """The 2-link arm in the 3-link action space: whatever the third action entry, the same
+    trajectory and rewards, bit for bit."""
+    label, env, params, run = small_families[2]
+    assert label == "reacher_multi/reacher2" and env.act_dim == 3
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    actions = jax.random.normal(jax.random.PRNGKey(1), (2, env.horizon, 3))
+    a, b = run(keys, params, actions.at[..., 2].set(0.0)), run(keys, params, actions.at[..., 2].set(5.0))
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
 
 
 def small_angle_period(qpos, dt):
@@ -129,13 +152,13 @@ def test_pendulum_mass_scales_torque_response(pend):
 def test_reacher_overrides_match_mjx_kinematics(small_families):
     """The overridden link lengths move MJX's own fingertip site to the closed-form tip."""
     mjx = mjx_module()
-    spec = small_families[2][0]  # the 3-link arm: two overridden child offsets and the tip site
-    env = spec.env
+    label, padded, params, _ = small_families[3]  # the 3-link arm: two overridden child offsets and the tip site
+    env = padded.inner
     q = jnp.array([0.3, -0.7, 1.1])
     site = jax.jit(jax.vmap(lambda task: mjx.kinematics(
         env.model_for(task), env.template.replace(qpos=q)).site_xpos[0, :2]))
-    tips = jax.vmap(lambda task: fingertip(q, task.lengths))(jax.tree.map(jnp.asarray, spec.train.params))
-    np.testing.assert_allclose(site(jax.tree.map(jnp.asarray, spec.train.params)), tips, atol=1e-5)
+    tips = jax.vmap(lambda task: fingertip(q, task.lengths))(params)
+    np.testing.assert_allclose(site(params), tips, atol=1e-5)
 
 
 def test_gradients_through_mjx_match_finite_differences():
@@ -236,3 +259,30 @@ def test_brax_adapter_wraps_brax_env_and_trains():
     assert int(state.generalist.step) == 8
     assert gen[-1] < 30.0  # episodes end before the horizon: termination reaches the trainer
     assert gen[-3:].mean() > gen[:3].mean()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("trainer", ["diffrollout", "ppo"])
+def test_reacher_multi_end_to_end(trainer, tmp_path):
+    """gensp-train on the 2-link + 3-link reacher family: one train compile, a report with each
+    arm's means, and the held-out evaluation (each task's specialist of its own arm)."""
+    from omegaconf import OmegaConf
+
+    from gensp_jax.experiment.cli import compose
+    from gensp_jax.experiment.run import evaluate_run, train
+
+    run_dir = str(tmp_path / "run")
+    overrides = ["experiment=reacher_multi", f"trainer={trainer}", "family.n_tasks=4", "family.n_heldout=2",
+                 "family.horizon=5", "family.frame_skip=1", "trainer.updates=4", "run.chunk_updates=2",
+                 "budget.episodes_per_task=2", "eval.episodes=4", "run.plots=false", "run.progress=false"]
+    if trainer == "ppo":
+        overrides.append("trainer.minibatches=2")
+    config = OmegaConf.to_container(compose(overrides + [f"run_dir={run_dir}"]), resolve=True)
+    report = train(validate(config), config, log=lambda *a: None)
+    assert report["timing"]["n_train_compiles"] == 1
+    arms = report["embodiments"]
+    assert [(e["embodiment"], e["tasks"]) for e in arms] == [("reacher2", [0, 1]), ("reacher3", [2, 3])]
+    assert all(np.isfinite(e["generalist_mean"]) and np.isfinite(e["specialists_mean"]) for e in arms)
+    held = evaluate_run(run_dir, "heldout", episodes=4)
+    assert [t["nearest_train_task"] // 2 for t in held["tasks"]] == [0, 1]
+    assert [e["tasks"] for e in held["embodiments"]] == [[0], [1]]

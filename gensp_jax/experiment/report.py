@@ -5,7 +5,8 @@ from __future__ import annotations
 
 def format_table(report: dict) -> str:
     """Per task: descriptor, generalist J, specialists J, oracle J*; then mean / worst / q10 /
-    regret rows, the problem-1 decomposition and the classical baselines."""
+    regret rows, the problem-1 decomposition, each embodiment's means (several embodiments) and
+    the classical baselines."""
     gen = report["populations"]["generalist"]
     spec = report["populations"]["specialists"]
     oracle = {"lqr": "J* (LQR)", "exact": "J* (exact)"}.get(report["oracle"], "J* (best spec.)")
@@ -35,6 +36,10 @@ def format_table(report: dict) -> str:
     out.append(f"decomposition of the generalist's regret: optimization error of specialists "
                f"{d['optimization_error_specialists']:.5f} + generalist vs trained specialists "
                f"{d['generalist_vs_specialists']:.5f}")
+    for e in report.get("embodiments", []):
+        out.append(f"embodiment {e['embodiment']:<10} tasks {e['tasks'][0]}-{e['tasks'][-1]}: generalist "
+                   f"{e['generalist_mean']:.5f}  specialists {e['specialists_mean']:.5f}  generalist vs "
+                   f"specialists {e['generalist_vs_specialists_rel']:+.2%}")
     for name, b in report.get("baselines", {}).items():
         out.append(f"baseline {name:<20} mean {b['mean']:.5f}  worst {b['worst']:.5f}  "
                    f"regret {b['regret_rel']:.3%}")

@@ -32,28 +32,36 @@ COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     """Everything a config builds: the family (with demonstrations attached for BC), the
-    generalist's and one specialist's trainers, and the population trainer over both."""
+    generalist's trainer, the specialists' trainers (one specialist's, per embodiment) and the
+    population trainer over both."""
 
     cfg: ExperimentConfig
     spec: FamilySpec
     train_family: TaskFamily
     generalist: Trainer
-    specialist: Trainer   # one specialist; the population vmaps it
+    specialists: tuple[Trainer, ...]  # one specialist per embodiment; the population vmaps each
     trainer: Trainer      # both populations, one update per call
     demos_meta: dict | None = None
     layout: sharding.Layout | None = None  # the device mesh and the state's shardings on it
+
+    @property
+    def specialist(self) -> Trainer:
+        """One specialist's trainer, for acting: every embodiment's specialist is the same network
+        over the common spaces, so their `act` is one function."""
+        return self.specialists[0]
 
     def abstract_state(self):
         return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(self.cfg.seed), self.train_family)
 
 
 def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
-                   layout: sharding.Layout | None = None) -> tuple[Trainer, Trainer]:
-    """(generalist, one specialist) for the configured algorithm and budget; with a `layout`,
-    their lane batches are sharded over its mesh."""
+                   layout: sharding.Layout | None = None) -> tuple[Trainer, tuple[Trainer, ...]]:
+    """(generalist, specialists: one specialist's trainer per embodiment) for the configured
+    algorithm and budget; with a `layout`, their lane batches are sharded over its mesh."""
     from gensp_jax.train import bc, ppo
 
     env, n, b, name = spec.env, spec.train.n_tasks, cfg.budget, cfg.trainer_name
+    members = getattr(env, "members", None) or (env,)  # several embodiments: a specialist env each
     lanes_gen, lanes_spec = ((layout.generalist_lanes, layout.specialist_lanes) if layout is not None
                              else (sharding.no_sharding, sharding.no_sharding))
     if name == "diffrollout":
@@ -63,15 +71,16 @@ def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
         weight = cfg.policy.head_penalty
         return (make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n), b.generalist_episodes, weight,
                                  lanes_gen),
-                make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n, specialist=True),
-                                 b.specialist_episodes, weight, lanes_spec))
+                tuple(make_diffrollout(cfg.trainer, m, cfg.policy.build(m.act_dim, n, specialist=True),
+                                       b.specialist_episodes, weight, lanes_spec) for m in members))
     make = {"ppo": ppo.make_ppo, "bc_rl": bc.make_bc_rl}.get(name)
     try:
         if make is not None:
             return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
-                    make(cfg.trainer, env, cfg.policy, n, b.specialist_episodes, specialist=True,
-                         shard_lanes=lanes_spec))
-        return bc.make_bc(cfg.trainer, env, cfg.policy, n), bc.make_bc(cfg.trainer, env, cfg.policy, n, True)
+                    tuple(make(cfg.trainer, m, cfg.policy, n, b.specialist_episodes, specialist=True,
+                               shard_lanes=lanes_spec) for m in members))
+        return (bc.make_bc(cfg.trainer, env, cfg.policy, n),
+                tuple(bc.make_bc(cfg.trainer, m, cfg.policy, n, True) for m in members))
     except ValueError as e:  # shape constraints the schema cannot see (minibatches vs batch)
         field, _, message = str(e).partition(": ")
         raise ConfigError(field, message) from None
@@ -140,12 +149,12 @@ def build(cfg: ExperimentConfig) -> Experiment:
         field, _, message = str(e).partition(": ")
         raise ConfigError(field if message else "family", message or str(e)) from None
     layout = build_layout(cfg, spec)
-    gen, one = build_trainers(cfg, spec, layout)
+    gen, specialists = build_trainers(cfg, spec, layout)
     family, meta = spec.train, None
     if cfg.trainer_name in ("bc", "bc_rl"):
         family, meta = attach_demos(cfg, spec)
-    population = make_population(gen, one, spmd_axis_name=sharding.TASK_AXIS)
-    return Experiment(cfg, spec, family, gen, one, population, meta, layout)
+    population = make_population(gen, specialists, spmd_axis_name=sharding.TASK_AXIS)
+    return Experiment(cfg, spec, family, gen, specialists, population, meta, layout)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -226,6 +235,8 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
                         "specialists": ev.summarize(J_spec, se_spec, w, J_opt, labels)},
         "decomposition": ev.decomposition(w, J_opt, J_spec, J_gen),
     }
+    if family.groups is not None:  # several embodiments: is each one solved by the one generalist?
+        report["embodiments"] = ev.embodiment_summaries(env.names, family.group_bounds(), w, J_opt, J_gen, J_spec)
     if linear:
         report["baselines"] = {name: ev.summarize(J, np.zeros_like(J), w, J_opt, labels)
                                for name, J in baselines.items()}
@@ -379,7 +390,8 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
     if exp.demos_meta is not None and primary:
         from gensp_jax.train.bc import save_demos
 
-        save_demos(os.path.join(run_dir, "demos.npz"), exp.train_family.data, exp.demos_meta)
+        save_demos(os.path.join(run_dir, "demos.npz"), exp.train_family.data, exp.demos_meta,
+                   exp.train_family.embodiment())
     ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
     abstract = exp.abstract_state()

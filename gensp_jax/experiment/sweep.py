@@ -390,14 +390,14 @@ def build_group(group: Group) -> list:
         demos = record_group_demos(group, specs)
     exps = []
     for p, spec, d in zip(group.points, specs, demos):
-        gen, one = run_mod.build_trainers(p.cfg, spec)
+        gen, specialists = run_mod.build_trainers(p.cfg, spec)
         from gensp_jax.population import make_population
 
         if d is None and p.cfg.trainer_name in ("bc", "bc_rl"):
             family, meta = run_mod.attach_demos(p.cfg, spec)
         else:
             family, meta = (spec.train, None) if d is None else (spec.train.replace(data=d[0]), d[1])
-        exps.append(run_mod.Experiment(p.cfg, spec, family, gen, one, make_population(gen, one), meta))
+        exps.append(run_mod.Experiment(p.cfg, spec, family, gen, specialists, make_population(gen, specialists), meta))
     return exps
 
 
@@ -451,8 +451,8 @@ def _group_program(group: Group, rep):
     def build_population(trainer_cfg):
         from gensp_jax.population import make_population
 
-        gen, one = run_mod.build_trainers(dataclasses.replace(cfg, trainer=trainer_cfg), rep.spec)
-        return make_population(gen, one)
+        gen, specialists = run_mod.build_trainers(dataclasses.replace(cfg, trainer=trainer_cfg), rep.spec)
+        return make_population(gen, specialists)
 
     return rep.trainer.init, sv.make_population_update(build_population, cfg.trainer)
 
@@ -641,7 +641,8 @@ def write_point(point: SweepPoint, exp, state, step: int, reports: dict, timing:
     if exp.demos_meta is not None:
         from gensp_jax.train.bc import save_demos
 
-        save_demos(os.path.join(run_dir, "demos.npz"), exp.train_family.data, exp.demos_meta)
+        save_demos(os.path.join(run_dir, "demos.npz"), exp.train_family.data, exp.demos_meta,
+                   exp.train_family.embodiment())
     ckpt = Checkpointer(run_dir, keep=exp.cfg.run.keep_checkpoints)
     ckpt.save(step, state, point.config)
     ckpt.close()

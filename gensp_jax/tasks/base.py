@@ -52,6 +52,9 @@ class TaskFamily:
       obs_mask, act_mask: `[N, obs_dim]` / `[N, act_dim]` 0/1 embeddings of each task's own
         spaces into the common padded ones (the lesson's phi_i maps) for families of several
         embodiments, else None. Padded action dims never reach the physics, loss or entropy.
+      groups: for a family of several embodiments (`tasks.embodiment.EmbodimentEnv`), the number
+        of tasks of each embodiment, tasks ordered by embodiment (static: each group is stepped
+        as its own vmapped batch); None for one embodiment.
     """
 
     params: PyTree
@@ -63,18 +66,41 @@ class TaskFamily:
     data: PyTree = None
     obs_mask: Any = None
     act_mask: Any = None
+    groups: tuple[int, ...] | None = struct.field(pytree_node=False, default=None)
 
     @property
     def n_tasks(self) -> int:
         return int(self.descriptor.shape[0])
+
+    def group_bounds(self) -> tuple[tuple[int, int], ...]:
+        """`[start, stop)` of each embodiment's tasks (one group of all N tasks if `groups` is None)."""
+        counts = (self.n_tasks,) if self.groups is None else self.groups
+        edges = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+        return tuple((int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]))
+
+    def embodiment(self) -> np.ndarray:
+        """`[N]` int32 embodiment index of each task (all 0 for one embodiment)."""
+        return np.repeat(np.arange(len(self.group_bounds())), [b - a for a, b in self.group_bounds()]).astype(np.int32)
+
+    def _groups_of(self, idx) -> tuple[int, ...] | None:
+        """`groups` of the sub-family `take(idx)` (empty groups kept, so each group still names its
+        embodiment): the tasks must stay ordered by embodiment."""
+        if self.groups is None:
+            return None
+        group = np.searchsorted(np.cumsum(self.groups), np.asarray(idx), side="right")
+        if np.any(np.diff(group) < 0):
+            raise ValueError(f"take: tasks {np.asarray(idx).tolist()} are not ordered by embodiment")
+        return tuple(int(c) for c in np.bincount(group, minlength=len(self.groups)))
 
     def __getitem__(self, i) -> PyTree:
         """Params of task i (no leading axis)."""
         return jax.tree.map(lambda p: p[i], self.params)
 
     def take(self, idx) -> "TaskFamily":
-        """Sub-family of the tasks `idx` (`[M]` ints); weights are renormalized."""
-        idx = jnp.asarray(idx)
+        """Sub-family of the tasks `idx` (`[M]` ints); weights are renormalized. A family of
+        several embodiments needs concrete indices ordered by embodiment."""
+        groups = self._groups_of(idx)
+        idx = idx if isinstance(idx, (np.ndarray, jax.Array)) else np.asarray(idx)  # numpy leaves need numpy indices
         w = self.weights[idx]
         return self.replace(
             params=jax.tree.map(lambda p: p[idx], self.params),
@@ -85,6 +111,7 @@ class TaskFamily:
             data=jax.tree.map(lambda d: d[idx], self.data),
             obs_mask=jax.tree.map(lambda m: m[idx], self.obs_mask),
             act_mask=jax.tree.map(lambda m: m[idx], self.act_mask),
+            groups=groups,
         )
 
     def singletons(self) -> "TaskFamily":
@@ -99,6 +126,7 @@ class TaskFamily:
             data=jax.tree.map(expand, self.data),
             obs_mask=jax.tree.map(expand, self.obs_mask),
             act_mask=jax.tree.map(expand, self.act_mask),
+            groups=None,
         )
 
 

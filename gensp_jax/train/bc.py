@@ -22,6 +22,7 @@ from flax import struct
 from gensp_jax.policies.distributions import Categorical, Gaussian
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
 from gensp_jax.tasks.base import Env, TaskFamily
+from gensp_jax.tasks.embodiment import concat_groups, embodiment_groups, task_slice
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
 from gensp_jax.sharding import no_sharding
 from gensp_jax.train.ppo import PPOConfig, make_ppo
@@ -96,25 +97,34 @@ def record_expert(env: Env, policy_fn, expert_params, family: TaskFamily, n_max:
     """Play `n_max` expert episodes per task; -> obs `[N, n_max, T, obs_dim]`, actions
     `[N, n_max, T, ...]`. `policy_fn(params_i, obs, task_id, descriptor, t)` as in evaluate."""
 
-    def episode(p, task, tid, desc, k):
+    def episode(env_g, p, task, tid, desc, k):
         k_reset, k_steps = jax.random.split(k)
-        state = env.reset(k_reset, task)
+        state = env_g.reset(k_reset, task)
 
         def step(state, inputs):
             k_t, t = inputs
-            obs = env.observe(task, state)
+            obs = env_g.observe(task, state)
             action = policy_fn(p, obs, tid, desc, t)
-            state, _, _ = env.step(k_t, task, state, action)
+            state, _, _ = env_g.step(k_t, task, state, action)
             return state, (obs, action)
 
         _, (obs, actions) = jax.lax.scan(step, state, (jax.random.split(k_steps, env.horizon), jnp.arange(env.horizon)))
         return obs, actions
 
-    def per_task(p, task, tid, desc, k):
-        return jax.vmap(lambda kk: episode(p, task, tid, desc, kk))(jax.random.split(k, n_max))
-
     keys = jax.random.split(key, family.n_tasks)
-    return jax.jit(jax.vmap(per_task))(expert_params, family.params, family.task_ids, family.descriptor, keys)
+
+    @jax.jit
+    def record(expert_params, family, keys):
+        def group(g):  # each embodiment group is its own vmapped batch
+            per_task = lambda p, task, tid, desc, k: jax.vmap(
+                lambda kk: episode(g.env, p, task, tid, desc, kk))(jax.random.split(k, n_max))
+            part = lambda tree: task_slice(tree, g.start, g.stop)
+            return jax.vmap(per_task)(part(expert_params), part(family.params), part(family.task_ids),
+                                      part(family.descriptor), part(keys))
+
+        return concat_groups([group(g) for g in embodiment_groups(env, family)])
+
+    return record(expert_params, family, keys)
 
 
 def demos_from_episodes(obs, actions, counts) -> Demos:
@@ -126,15 +136,18 @@ def demos_from_episodes(obs, actions, counts) -> Demos:
     return Demos(obs=rec(obs), action=rec(actions), mask=mask)
 
 
-def save_demos(path: str, demos: Demos, meta: dict) -> None:
+def save_demos(path: str, demos: Demos, meta: dict, robot=None) -> None:
     """Versioned `.npz`: flat records `robot, task, episode_step, obs, action` (valid ones only)
-    plus `meta` (JSON: format, version, family, dims, horizon, demos_per_task, expert)."""
+    plus `meta` (JSON: format, version, family, dims, horizon, demos_per_task, expert).
+    robot: `[N]` embodiment index of each task (default 0: one embodiment); obs and actions are
+    in the family's common (padded) spaces."""
     mask = np.asarray(demos.mask) > 0
     N, M = mask.shape
+    robot = np.zeros((N, M), np.int32) if robot is None else np.repeat(np.asarray(robot, np.int32)[:, None], M, 1)
     task = np.repeat(np.arange(N)[:, None], M, axis=1)
     step = np.broadcast_to(np.arange(M)[None, :], (N, M))
     meta = {"format": DEMOS_FORMAT, "version": DEMOS_VERSION, **meta}
-    np.savez(path, robot=np.zeros(mask.sum(), np.int32), task=task[mask].astype(np.int32),
+    np.savez(path, robot=robot[mask], task=task[mask].astype(np.int32),
              record=step[mask].astype(np.int32), obs=np.asarray(demos.obs)[mask],
              action=np.asarray(demos.action)[mask], meta=np.array(json.dumps(meta)))
 
@@ -169,11 +182,14 @@ def bc_nll(apply_out, dist, params, family: TaskFamily, batch_size: int, key) ->
     obs, action, mask = flat(d.obs), flat(d.action), flat(d.mask)
     tid = jnp.repeat(family.task_ids, M)
     desc = jnp.repeat(family.descriptor, M, axis=0)
+    # Several embodiments: padded action dims are out of the likelihood.
+    act_mask = None if family.act_mask is None else jnp.repeat(jnp.asarray(family.act_mask, jnp.float32), M, axis=0)
     if batch_size:
         idx = jax.random.choice(key, N * M, (batch_size,), p=mask / mask.sum())
         obs, action, tid, desc, mask = obs[idx], action[idx], tid[idx], desc[idx], jnp.ones((batch_size,))
+        act_mask = None if act_mask is None else act_mask[idx]
     out = apply_out(params, obs, tid, desc)
-    nll = -dist.log_prob(out, action, params.get("log_std"))
+    nll = -dist.log_prob(out, action, params.get("log_std"), act_mask)
     return jnp.sum(nll * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 

@@ -56,7 +56,7 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
 
     def loss_fn(params, family: TaskFamily, key):
         key_tasks, key_lanes = jax.random.split(key)
-        tasks = shard_lanes(lane_tasks(key_tasks, family, episodes, cfg.task_sampling))
+        tasks = shard_lanes(lane_tasks(key_tasks, family, episodes, cfg.task_sampling, env))
         act = lambda obs, tid, desc, t: net.apply(params, obs, tid, desc)
         returns = family_returns(env, act, family, tasks, shard_lanes(jax.random.split(key_lanes, episodes)),
                                  cfg.remat, cfg.unroll, cfg.window)

@@ -21,7 +21,8 @@ from gensp_jax.policies.networks import PolicyConfig, head_penalty
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
-from gensp_jax.train.rollout import lane_tasks
+from gensp_jax.tasks.embodiment import concat_groups, group_key
+from gensp_jax.train.rollout import LaneGroup, lane_groups, lane_tasks
 
 LOG_STDS = ("state_independent", "state_dependent")
 ADV_NORMS = ("batch", "per_task", "none")
@@ -262,14 +263,27 @@ class Collector:
         return v if aux.value is None else aux.value.denormalize(v, task)
 
     def collect(self, params, aux, family: TaskFamily, key):
-        """-> (Transition `[T, L]`, lane task index `[L]`, discounted returns `[L]`)."""
-        env, L = self.env, self.episodes
+        """-> (Transition `[T, L]`, lane task index `[L]`, discounted returns `[L]`). Each
+        embodiment group's lanes are played as their own vmapped batch (`rollout.lane_groups`)."""
         key_tasks, key_reset, key_steps = jax.random.split(key, 3)
-        tasks = self.shard(lane_tasks(key_tasks, family, L, self.cfg.task_sampling))
+        groups = lane_groups(self.env, family, self.episodes)
+        tasks = self.shard(lane_tasks(key_tasks, family, self.episodes, self.cfg.task_sampling, self.env))
+        shard = self.shard if len(groups) == 1 else no_sharding  # a group's lanes need not divide the mesh
+        parts = [self.play(g, len(groups), shard, params, aux, family, tasks, key_reset, key_steps) for g in groups]
+        traj, returns = concat_groups([p[0] for p in parts], axis=1), concat_groups([p[1] for p in parts])
+        # The episode ends at the horizon: the last step is terminal.
+        return traj.replace(done=traj.done.at[-1].set(True)), tasks, returns
+
+    def play(self, g: LaneGroup, n_groups: int, shard, params, aux, family: TaskFamily, all_tasks, key_reset,
+             key_steps):
+        """The lanes of group `g` (of `n_groups`): -> (Transition `[T, L_g]`, returns `[L_g]`).
+        Reset and env keys are the whole batch's, sliced, so one group draws what it always drew."""
+        env, L, lanes = g.env, self.episodes, slice(g.lane_start, g.lane_stop)
+        tasks = all_tasks[lanes]
         lane = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
         tid, desc = family.task_ids[tasks], family.descriptor[tasks]
         act_mask = lane_act_mask(family, tasks)
-        state = jax.vmap(env.reset)(self.shard(jax.random.split(key_reset, L)), lane)
+        state = jax.vmap(env.reset)(shard(jax.random.split(key_reset, L)[lanes]), lane)
         log_std = params.get("log_std")
 
         def step(carry, inputs):
@@ -280,11 +294,11 @@ class Collector:
             obs = self.normalize(aux, raw_obs)
             out, value = self.apply(params, obs, tid, desc, t / env.horizon)
             value = self.value(aux, value, tasks)
-            u = self.dist.sample(k_act, out, log_std)
+            u = self.dist.sample(group_key(k_act, g.index, n_groups), out, log_std)
             if act_mask is not None:  # padded dims: a fixed 0, out of the physics and the loss
                 u = u * act_mask
             logp = self.dist.log_prob(out, u, log_std, act_mask)
-            state, reward, done = jax.vmap(env.step)(self.shard(jax.random.split(k_env, L)), lane, state,
+            state, reward, done = jax.vmap(env.step)(shard(jax.random.split(k_env, L)[lanes]), lane, state,
                                                      self.dist.postprocess(u))
             reward = reward * alive  # an env may keep paying after its terminal step; we do not
             tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward,
@@ -292,11 +306,9 @@ class Collector:
             return (state, disc * env.discount, alive * (1.0 - done)), (tr, disc * reward)
 
         xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
-        init = (state, jnp.ones(()), jnp.ones((L,)))
+        init = (state, jnp.ones(()), jnp.ones((g.lane_stop - g.lane_start,)))
         _, (traj, disc_rewards) = jax.lax.scan(step, init, xs)
-        # The episode ends at the horizon: the last step is terminal.
-        traj = traj.replace(done=traj.done.at[-1].set(True))
-        return traj, tasks, disc_rewards.sum(0)
+        return traj, disc_rewards.sum(0)
 
 
 def lane_act_mask(family: TaskFamily, tasks):

@@ -1,5 +1,6 @@
 """Planar k-link reacher on MJX (k = 2 or 3): link lengths and masses vary, and the target is
-part of the task (goal-conditioned).
+part of the task (goal-conditioned). `reacher_multi`: 2- and 3-link arms in one family
+(several embodiments in common padded spaces, `tasks.embodiment`).
 
 qpos = joint angles q `[k]`, qvel `[k]`; observation [cos q, sin q, q_dot, tip - target]
 (`3 k + 2`); one torque motor per joint (gear 1 N m). The fingertip is computed in closed form,
@@ -17,6 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.tasks.base import make_family, nearest_task
+from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv
 from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
     MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, sample_tasks, uniform,
@@ -25,7 +28,9 @@ from gensp_jax.tasks.mjx.base import (
 
 @struct.dataclass
 class ReacherParams:
-    """One task (or `[N]`): lengths `[k]` m, masses `[k]` kg, target `[2]` m."""
+    """One task (or `[N]`): lengths `[k]` m, masses `[k]` kg, target `[2]` m. In a family of
+    several arms the lengths and masses are padded with zeros to the longest arm; a k-link env
+    reads its first k."""
 
     lengths: jax.Array
     masses: jax.Array
@@ -77,12 +82,12 @@ class ReacherEnv(MJXEnv):
         return uniform(key_q, -0.1, 0.1, (k,)), uniform(key_v, -0.05, 0.05, (k,))
 
     def reward(self, task: ReacherParams, state: PhysState, ctrl):
-        d = fingertip(state.qpos, task.lengths) - task.target
+        d = fingertip(state.qpos, task.lengths[: self.n_links]) - task.target
         terms = {"distance": -jnp.sqrt(jnp.sum(d**2) + 1e-4), "effort": -0.01 * jnp.sum(ctrl**2)}
         return sum(terms.values()), terms
 
     def observe(self, task: ReacherParams, state: PhysState):
-        d = fingertip(state.qpos, task.lengths) - task.target
+        d = fingertip(state.qpos, task.lengths[: self.n_links]) - task.target
         return jnp.concatenate([jnp.cos(state.qpos), jnp.sin(state.qpos), state.qvel, d])
 
 
@@ -139,3 +144,72 @@ def reacher(
     held = (reacher_raw(k, lengths, masses, target_radius, n_heldout, seed + 1) if heldout_tasks is None
             else explicit_tasks("heldout_tasks", heldout_tasks, cols))
     return physics_spec("reacher", env, reacher_params(k), reacher_names(k), train, held)
+
+
+def reacher_obs_index(k: int, k_max: int) -> tuple[int, ...]:
+    """Slots of a k-link observation [cos q, sin q, q_dot, tip - target] in the common k_max-link
+    one: joint j's cosine, sine and velocity sit in the same slots for every arm."""
+    joints = lambda block: [block * k_max + j for j in range(k)]
+    return tuple(joints(0) + joints(1) + joints(2) + [3 * k_max, 3 * k_max + 1])
+
+
+def reacher_multi_names(k_max: int) -> tuple[str, ...]:
+    return ("n_links",) + reacher_names(k_max)
+
+
+def reacher_multi_raw(links, k_max, lengths, masses, target_radius, n_per: int, seed: int) -> np.ndarray:
+    """`[G n_per, 2 k_max + 3]` rows [n_links, lengths, masses (zero-padded to k_max), target]
+    of n_per tasks per arm, ordered by arm (each arm's draws as `reacher_raw`)."""
+    rows = []
+    for k in links:
+        raw = reacher_raw(k, lengths, masses, target_radius, n_per, seed + 97 * k)
+        pad = np.zeros((n_per, k_max - k))
+        rows.append(np.concatenate([np.full((n_per, 1), k), raw[:, :k], pad, raw[:, k:2 * k], pad, raw[:, 2 * k:]], 1))
+    return np.concatenate(rows)
+
+
+def reacher_multi(
+    n_tasks: int = 8, links: tuple = (2, 3), lengths: tuple = (0.6, 1.0), masses: tuple = (0.5, 1.5),
+    target_radius: tuple = (0.3, 0.85), horizon: int = 50, gamma: float = 0.99, frame_skip: int = 4,
+    seed: int = 0, n_heldout: int = 8,
+) -> FamilySpec:
+    """Reachers of several arms (`links`, e.g. 2 and 3 links): N / len(links) tasks per arm,
+    lengths, masses and targets drawn per task as in `reacher`. Every arm lives in the common
+    spaces of the longest one (k_max = max(links)): observation `[3 k_max + 2]` (joint j's
+    features in the same slots for every arm, zeros for missing joints), action `[k_max]` (an arm
+    reads its first k). Descriptor: [n_links, lengths, masses (zero-padded), target]: the
+    embodiment is part of the context. Held-out tasks: n_heldout / len(links) per arm, each
+    with the nearest training task of the same arm."""
+    links = tuple(int(k) for k in links)
+    if len(links) < 2 or len(set(links)) != len(links) or any(k not in (2, 3) for k in links):
+        raise ValueError(f"family.links: need at least two distinct arms from 2, 3; got {list(links)!r}")
+    for field, n in (("n_tasks", n_tasks), ("n_heldout", n_heldout)):
+        if n % len(links):
+            raise ValueError(f"family.{field}: {n} does not split evenly over the {len(links)} arms {list(links)}")
+    lengths, masses, target_radius = check_reacher_ranges(lengths, masses, target_radius)
+    k_max = max(links)
+    members = tuple(PaddedEnv(reacher_env(k, horizon, gamma, frame_skip), obs_dim=3 * k_max + 2, act_dim=k_max,
+                              obs_index=reacher_obs_index(k, k_max), name=f"reacher{k}") for k in links)
+    env = EmbodimentEnv(members)
+    names = reacher_multi_names(k_max)
+
+    def params(raw):
+        raw = np.asarray(raw, np.float32)
+        return ReacherParams(lengths=raw[:, 1:1 + k_max], masses=raw[:, 1 + k_max:1 + 2 * k_max],
+                             target=raw[:, 1 + 2 * k_max:])
+
+    def family(raw, reference, ids, n_per):
+        groups = (n_per,) * len(links)
+        arm = np.repeat(np.arange(len(links)), n_per)
+        return make_family(params(raw), raw, reference, ids, names).replace(
+            groups=groups, obs_mask=np.stack([members[g].obs_mask for g in arm]),
+            act_mask=np.stack([members[g].act_mask for g in arm]))
+
+    n_train, n_held = n_tasks // len(links), n_heldout // len(links)
+    train_raw = reacher_multi_raw(links, k_max, lengths, masses, target_radius, n_train, seed)
+    held_raw = reacher_multi_raw(links, k_max, lengths, masses, target_radius, n_held, seed + 1)
+    held_ids = np.concatenate([g * n_train + nearest_task(held_raw[g * n_held:(g + 1) * n_held],
+                                                          train_raw[g * n_train:(g + 1) * n_train])
+                               for g in range(len(links))])
+    return FamilySpec("reacher_multi", env, family(train_raw, train_raw, np.arange(n_tasks), n_train),
+                      family(held_raw, train_raw, held_ids, n_held))
