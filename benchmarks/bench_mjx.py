@@ -63,7 +63,7 @@ def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
         return jnp.concatenate([jax.vmap(one(g.env))(keys[g.lane_start:g.lane_stop],
                                                      task_slice(tasks, g.lane_start, g.lane_stop)) for g in groups])
 
-    idx = lane_tasks(None, family, lanes, "stratified", env)
+    idx = lane_tasks(jax.random.PRNGKey(0), family, lanes, "stratified", env)
     tasks = jax.tree.map(lambda p: jnp.asarray(p)[idx], family.params)
     keys = jax.random.split(jax.random.PRNGKey(0), lanes)
     t0 = time.perf_counter()

@@ -2,7 +2,8 @@
 
 Public API (shapes in each docstring):
 - tasks: `scalar_linear`, `joint2` -> `FamilySpec(env, train, heldout)`; `TaskFamily`,
-  `LinearGaussianEnv`, `LinearParams`, `FAMILIES`.
+  `LinearGaussianEnv`, `LinearParams`, `FAMILIES`; several embodiments in one family:
+  `PaddedEnv` (one embodiment in common `[obs_dim]` / `[act_dim]` spaces), `EmbodimentEnv`.
 - policies: `PolicyNet`, `PolicyConfig`, `head_penalty`.
 - training: `make_diffrollout`, `DiffRolloutConfig`, `TrainState`, `Trainer`;
   `make_population`, `vmap_trainer`, `make_chunk`, `PopulationState`.
@@ -24,13 +25,14 @@ from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
 from gensp_jax.population import PopulationState, make_chunk, make_population, vmap_trainer
 from gensp_jax.sharding import LaneSharding, Layout, MeshConfig, make_layout
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
+from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv
 from gensp_jax.train.base import Trainer, TrainState
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
 from gensp_jax.sweep_vmap import (EvalUnits, FlatDemos, SweepValues, flatten_demos, make_flat_bc, make_sweep_chunk,
                                   pad_family, unit_returns)
 
 __all__ = [
-    "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2",
+    "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2", "EmbodimentEnv", "PaddedEnv",
     "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
     "make_population", "vmap_trainer", "Trainer", "TrainState", "DiffRolloutConfig",
     "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",

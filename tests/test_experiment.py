@@ -121,8 +121,8 @@ def test_eval_restores_same_numbers(finished_run):
         assert again["populations"][pop]["mean"] == pytest.approx(report["populations"][pop]["mean"], abs=1e-6)
 
 
-@pytest.mark.parametrize("overrides", [
-    ["experiment=seed_lab"], ["experiment=joint_lqr"],
+@pytest.mark.parametrize("overrides", [  # experiment=seed_lab, the default, is `finished_run`
+    ["experiment=joint_lqr"],
     ["policy=one_hot"], ["policy=descriptor_mlp"], ["policy=multihead"], ["policy=film"],
     ["budget.mode=matched_total", "budget.episodes_per_update=10", "trainer.task_sampling=random",
      "trainer.lr_schedule=constant"],

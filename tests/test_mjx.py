@@ -243,7 +243,7 @@ def test_brax_adapter_wraps_brax_env_and_trains():
     from gensp_jax.policies.networks import PolicyConfig
     from gensp_jax.population import make_chunk, make_population
     from gensp_jax.tasks.mjx.brax_adapter import inverted_pendulum
-    from gensp_jax.train.ppo import PPOConfig, make_ppo
+    from gensp_jax.train.ppo import Collector, PPOConfig, make_networks, make_ppo
 
     spec = inverted_pendulum(n_tasks=2, horizon=30)
     env, fam = spec.env, spec.train
@@ -252,12 +252,18 @@ def test_brax_adapter_wraps_brax_env_and_trains():
     policy = PolicyConfig(context="descriptor", head_hidden=(32,))
     pop = make_population(make_ppo(cfg, env, policy, 2, 32), make_ppo(cfg, env, policy, 2, 16, specialist=True))
     state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)
+    # Termination reaches the trainer: with the initial policy the pole falls before the horizon
+    # in some lanes, which are then invalid and earn nothing.
+    _, apply, dist = make_networks(policy, env, 2, False, cfg)
+    traj, _, _ = jax.jit(Collector(env, apply, dist, 32, cfg).collect)(
+        state.generalist.params, state.generalist.aux, fam, jax.random.PRNGKey(1))
+    valid, reward = np.asarray(traj.valid), np.asarray(traj.reward)
+    assert valid[0].all() and valid[-1].mean() < 1.0 and np.all(reward[valid == 0] == 0.0)
     chunk = jax.jit(make_chunk(pop, 8))
     state, metrics = chunk(state, fam)
     gen = np.asarray(metrics["generalist"]["mean_return"])
     assert np.all(np.isfinite(gen)) and np.all(np.isfinite(np.asarray(metrics["specialists"]["mean_return"])))
     assert int(state.generalist.step) == 8
-    assert gen[-1] < 30.0  # episodes end before the horizon: termination reaches the trainer
     assert gen[-3:].mean() > gen[:3].mean()
 
 
