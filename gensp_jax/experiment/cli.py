@@ -101,6 +101,21 @@ def train_main() -> None:
     _train_task(compose(args))
 
 
+def train_entry() -> None:
+    """The `gensp-train` console script: `train_main`, then exit without the interpreter's
+    teardown. By then everything the run writes is closed and on disk (checkpoints, metrics,
+    report, plots); destroying the XLA client and every module would cost ~0.5 s on a small
+    CPU, a tenth of the seed lab. Runs under jax.distributed keep the normal exit (its
+    shutdown hook tells the coordinator)."""
+    train_main()
+    import jax
+
+    if not jax.distributed.is_initialized():
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
+
+
 def eval_main(argv: list[str] | None = None) -> None:
     """`gensp-eval RUN_DIR [--split train|heldout] [--episodes K]`."""
     from gensp_jax.experiment.config import SPLITS, ConfigError
