@@ -281,8 +281,8 @@ def test_reacher_multi_end_to_end(trainer, tmp_path):
     overrides = ["experiment=reacher_multi", f"trainer={trainer}", "family.n_tasks=4", "family.n_heldout=2",
                  "family.horizon=5", "family.frame_skip=1", "trainer.updates=4", "run.chunk_updates=2",
                  "budget.episodes_per_task=2", "eval.episodes=4", "run.plots=false", "run.progress=false"]
-    if trainer == "ppo":
-        overrides.append("trainer.minibatches=2")
+    if trainer == "ppo":  # the experiment's diffrollout window is no PPO key
+        overrides += ["trainer.minibatches=2", "~trainer.window"]
     config = OmegaConf.to_container(compose(overrides + [f"run_dir={run_dir}"]), resolve=True)
     report = train(validate(config), config, log=lambda *a: None)
     assert report["timing"]["n_train_compiles"] == 1
