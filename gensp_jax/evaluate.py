@@ -17,7 +17,7 @@ import numpy as np
 
 from gensp_jax.oracles import lqr
 from gensp_jax.tasks.base import Env, TaskFamily
-from gensp_jax.tasks.embodiment import concat_groups, embodiment_groups, task_slice
+from gensp_jax.tasks.embodiment import vmap_over_tasks
 from gensp_jax.train.rollout import episode_return
 
 # policy_fn(params, obs, task_id, descriptor, t) -> action
@@ -35,19 +35,14 @@ def task_returns(env: Env, policy_fn: PolicyFn, params, family: TaskFamily, key:
     n = family.n_tasks
     keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i), n_episodes))(jnp.arange(n))
 
-    def group_returns(g):
-        def one_task(p, task, tid, desc, task_keys):
+    def one_task(env_g):
+        def run(p, task, tid, desc, task_keys):
             act = lambda obs, tid_, desc_, t: policy_fn(p, obs, tid_, desc_, t)
-            run = lambda k: episode_return(g.env, act, task, tid, desc, k)
-            return jax.vmap(run)(task_keys)
+            return jax.vmap(lambda k: episode_return(env_g, act, task, tid, desc, k))(task_keys)
+        return run if per_task_params else lambda *rest: run(params, *rest)
 
-        part = lambda tree: task_slice(tree, g.start, g.stop)
-        in_p = 0 if per_task_params else None
-        return jax.vmap(one_task, in_axes=(in_p, 0, 0, 0, 0))(
-            part(params) if per_task_params else params, part(family.params), part(family.task_ids),
-            part(family.descriptor), part(keys))
-
-    return concat_groups([group_returns(g) for g in embodiment_groups(env, family)])
+    per_task = (family.params, family.task_ids, family.descriptor, keys)
+    return vmap_over_tasks(env, family, one_task, *((params,) + per_task if per_task_params else per_task))
 
 
 def trainer_policy_fn(act) -> PolicyFn:

@@ -201,13 +201,21 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
     """The report's evaluation part for `split`: oracle, both populations, decomposition,
     baselines. Specialists play held-out tasks with the nearest training task's specialist.
     `program`: this split's `evaluation_program` if already compiled."""
-    family = split_family(exp, split)
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
+    G = population_returns(exp, state, split, episodes, seed, program)
+    return report_from_returns(exp, split, G["generalist"], G["specialists"], G["optimal"], G["oracle_J"],
+                               G["baselines"])
+
+
+def report_from_returns(exp: Experiment, split: str, G_gen, G_spec, G_opt=None, J_opt=None,
+                        baselines: dict | None = None) -> dict:
+    """The report's evaluation part for `split` from the evaluation returns `[N, E]` of both
+    populations (and, on linear families, the Riccati policy's `G_opt` on the same episodes with
+    the exact `J_opt [N]`, and the classical `baselines`: name -> `[N]`). Shared by `gensp-train`,
+    `gensp-eval` and the vmapped sweep path, so their report.json files agree."""
+    family = split_family(exp, split)
     env = exp.spec.env
     linear = is_linear(exp.spec)
-    G = population_returns(exp, state, split, episodes, seed, program)
-    G_gen, G_spec, G_opt, J_opt, baselines = (G[k] for k in ("generalist", "specialists", "optimal",
-                                                             "oracle_J", "baselines"))
     labels = list(range(family.n_tasks))
     w = np.asarray(family.weights, np.float64)
     if linear:
@@ -215,10 +223,11 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
         est = lambda G: ev.per_task_estimates(G, G_opt, J_opt)
     elif hasattr(env, "optimal_return"):  # a closed-form optimum without a paired policy
         oracle_kind, est = "exact", ev.per_task_estimates
-        J_opt = np.asarray(jax.vmap(env.optimal_return)(family.params), np.float64)
+        J_opt = jax.vmap(env.optimal_return)(family.params)
     else:  # no closed form: the trained specialists are the reference (issue 4's families)
         oracle_kind, est = "best_specialist", ev.per_task_estimates
         J_opt = est(G_spec)[0]
+    J_opt = np.asarray(J_opt, np.float64)
     J_gen, se_gen = est(G_gen)
     J_spec, se_spec = est(G_spec)
     report = {
@@ -230,14 +239,14 @@ def evaluate_populations(exp: Experiment, state: PopulationState, split: str = "
         "oracle_mean": float(w @ J_opt),
         "estimator": ("control variate: exact J* + paired mean of (G - G_opt) on common random numbers"
                       if linear else "Monte Carlo mean"),
-        "eval_episodes_per_task": episodes,
+        "eval_episodes_per_task": int(np.shape(G_gen)[1]),
         "populations": {"generalist": ev.summarize(J_gen, se_gen, w, J_opt, labels),
                         "specialists": ev.summarize(J_spec, se_spec, w, J_opt, labels)},
         "decomposition": ev.decomposition(w, J_opt, J_spec, J_gen),
     }
     if family.groups is not None:  # several embodiments: is each one solved by the one generalist?
         report["embodiments"] = ev.embodiment_summaries(env.names, family.group_bounds(), w, J_opt, J_gen, J_spec)
-    if linear:
+    if baselines is not None:
         report["baselines"] = {name: ev.summarize(J, np.zeros_like(J), w, J_opt, labels)
                                for name, J in baselines.items()}
     return report

@@ -582,43 +582,9 @@ def evaluate_group(group: Group, exps, states) -> list[dict]:
                             families, units, key, rep.cfg.eval.episodes, linear))
     reports = []
     for p, e in enumerate(exps):
-        reports.append({split: split_report(e, split, *(x[rows[(p, split)]] for x in out), linear)
+        reports.append({split: run_mod.report_from_returns(e, split, *(x[rows[(p, split)]] for x in out))
                         for split in ("train", "heldout")})
     return reports
-
-
-def split_report(exp, split: str, G_gen, G_spec, G_opt, J_opt, linear: bool) -> dict:
-    """The evaluation part of report.json for one split (as `run.evaluate_populations`, less
-    the classical baselines), from the returns `[N, E]` of one point."""
-    family = run_mod.split_family(exp, split)
-    env = exp.spec.env
-    w = np.asarray(family.weights, np.float64)
-    labels = list(range(family.n_tasks))
-    if linear:
-        oracle_kind = "lqr"
-        est = lambda G: ev.per_task_estimates(G, G_opt, J_opt)
-    elif hasattr(env, "optimal_return"):
-        oracle_kind, est = "exact", ev.per_task_estimates
-        J_opt = np.asarray(jax.vmap(env.optimal_return)(family.params), np.float64)  # as run.py: no new jit per point
-    else:
-        oracle_kind, est = "best_specialist", ev.per_task_estimates
-        J_opt = est(G_spec)[0]
-    J_gen, se_gen = est(G_gen)
-    J_spec, se_spec = est(G_spec)
-    J_opt = np.asarray(J_opt, np.float64)
-    return {
-        "family": exp.spec.name, "split": split, "n_tasks": family.n_tasks,
-        "tasks": [{"task": i, "nearest_train_task": int(family.task_ids[i]),
-                   **{name: float(v) for name, v in zip(family.descriptor_names, family.raw_descriptor[i])}}
-                  for i in labels],
-        "oracle": oracle_kind, "oracle_J": [float(x) for x in J_opt], "oracle_mean": float(w @ J_opt),
-        "estimator": ("control variate: exact J* + paired mean of (G - G_opt) on common random numbers"
-                      if linear else "Monte Carlo mean"),
-        "eval_episodes_per_task": int(np.shape(G_gen)[1]),
-        "populations": {"generalist": ev.summarize(J_gen, se_gen, w, J_opt, labels),
-                        "specialists": ev.summarize(J_spec, se_spec, w, J_opt, labels)},
-        "decomposition": ev.decomposition(w, J_opt, J_spec, J_gen),
-    }
 
 
 def point_budget(exp) -> dict:

@@ -144,6 +144,13 @@ def task_slice(tree, start: int, stop: int):
     return jax.tree.map(lambda x: x[start:stop], tree)
 
 
+def vmap_over_tasks(env: Env, family: TaskFamily, fn, *per_task):
+    """`jax.vmap(fn(env_g))` over each embodiment group's slice of the `[N]`-leading trees
+    `per_task`, concatenated back to `[N, ...]` (one group, one vmap, for an ordinary env)."""
+    return concat_groups([jax.vmap(fn(g.env))(*(task_slice(t, g.start, g.stop) for t in per_task))
+                          for g in embodiment_groups(env, family)])
+
+
 def concat_groups(parts, axis: int = 0):
     """Concatenate per-group pytrees along `axis` (a single group is returned as is)."""
     if len(parts) == 1:

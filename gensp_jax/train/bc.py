@@ -22,7 +22,7 @@ from flax import struct
 from gensp_jax.policies.distributions import Categorical, Gaussian
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
 from gensp_jax.tasks.base import Env, TaskFamily
-from gensp_jax.tasks.embodiment import concat_groups, embodiment_groups, task_slice
+from gensp_jax.tasks.embodiment import vmap_over_tasks
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
 from gensp_jax.sharding import no_sharding
 from gensp_jax.train.ppo import PPOConfig, make_ppo
@@ -113,17 +113,12 @@ def record_expert(env: Env, policy_fn, expert_params, family: TaskFamily, n_max:
 
     keys = jax.random.split(key, family.n_tasks)
 
-    @jax.jit
-    def record(expert_params, family, keys):
-        def group(g):  # each embodiment group is its own vmapped batch
-            per_task = lambda p, task, tid, desc, k: jax.vmap(
-                lambda kk: episode(g.env, p, task, tid, desc, kk))(jax.random.split(k, n_max))
-            part = lambda tree: task_slice(tree, g.start, g.stop)
-            return jax.vmap(per_task)(part(expert_params), part(family.params), part(family.task_ids),
-                                      part(family.descriptor), part(keys))
+    def per_task(env_g):
+        return lambda p, task, tid, desc, k: jax.vmap(
+            lambda kk: episode(env_g, p, task, tid, desc, kk))(jax.random.split(k, n_max))
 
-        return concat_groups([group(g) for g in embodiment_groups(env, family)])
-
+    record = jax.jit(lambda params, family, keys: vmap_over_tasks(  # each embodiment group its own batch
+        env, family, per_task, params, family.params, family.task_ids, family.descriptor, keys))
     return record(expert_params, family, keys)
 
 
