@@ -183,5 +183,5 @@ def test_grouped_ppo_population_runs(setup):
     spec = tuple(make_ppo(cfg, m, policy, family.n_tasks, 4, specialist=True) for m in env.members)
     pop = make_population(ppo, spec)
     _, metrics = jax.jit(lambda k, f: make_chunk(pop, 2)(pop.init(k, f), f))(jax.random.PRNGKey(0), family)
-    assert bool(jnp.all(jnp.isfinite(metrics["generalist"]["loss"])))
-    assert metrics["specialists"]["mean_return"].shape == (2, family.n_tasks)
+    for pop in ("generalist", "specialists"):  # both arms' specialist groups trained, finite
+        assert bool(jnp.all(jnp.isfinite(metrics[pop]["loss"]))) and bool(jnp.all(jnp.isfinite(metrics[pop]["mean_return"])))

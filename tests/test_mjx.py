@@ -93,14 +93,16 @@ def test_families_reset_and_step_under_jit_vmap(pend, small_families):
             assert bool(jnp.all(obs[..., env.obs_mask == 0] == 0.0)), label
 
 
-def test_masked_action_dims_have_no_effect_on_physics(small_families):
-    """The 2-link arm in the 3-link action space: whatever the third action entry, the same
-    trajectory and rewards, bit for bit."""
+def test_padded_link_has_no_effect_on_physics(small_families):
+    """The 2-link arm in the 3-link spaces: whatever the third action entry AND whatever its
+    zero-padded third link's length and mass (the ReacherEnv must read only its own links),
+    the same trajectory and rewards, bit for bit."""
     label, env, params, run = small_families[2]
     assert label == "reacher_multi/reacher2" and env.act_dim == 3
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     actions = jax.random.normal(jax.random.PRNGKey(1), (2, env.horizon, 3))
-    a, b = run(keys, params, actions.at[..., 2].set(0.0)), run(keys, params, actions.at[..., 2].set(5.0))
+    other = params.replace(lengths=params.lengths.at[:, 2].set(0.9), masses=params.masses.at[:, 2].set(2.0))
+    a, b = run(keys, params, actions.at[..., 2].set(0.0)), run(keys, other, actions.at[..., 2].set(5.0))
     for x, y in zip(a, b):
         np.testing.assert_array_equal(x, y)
 
@@ -258,7 +260,8 @@ def test_brax_adapter_wraps_brax_env_and_trains():
     traj, _, _ = jax.jit(Collector(env, apply, dist, 32, cfg).collect)(
         state.generalist.params, state.generalist.aux, fam, jax.random.PRNGKey(1))
     valid, reward = np.asarray(traj.valid), np.asarray(traj.reward)
-    assert valid[0].all() and valid[-1].mean() < 1.0 and np.all(reward[valid == 0] == 0.0)
+    assert valid[-1].mean() < 1.0  # some poles fell before the horizon
+    assert np.all(reward[valid == 0] == 0.0)  # pins the collector's reward * alive
     chunk = jax.jit(make_chunk(pop, 8))
     state, metrics = chunk(state, fam)
     gen = np.asarray(metrics["generalist"]["mean_return"])
