@@ -128,7 +128,7 @@ def test_eval_restores_same_numbers(finished_run):
      "trainer.lr_schedule=constant"],
     ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=state_dependent", "trainer.tanh=true",
      "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead", "policy.linear_skip=true"],
-    ["experiment=seed_lab_ppo", "trainer.minibatches=2"],   # trainer=ppo with its defaults
+    ["experiment=seed_lab_ppo", "trainer.minibatches=2"],   # trainer=ppo's own keys at their defaults (descriptor policy, linear skip)
     ["trainer=bc", "trainer.demos_per_task=[1,2,3,4,5]"],
     ["trainer=bc_rl", "trainer.minibatches=2", "trainer.demos_per_task=2", "trainer.bc_pretrain_updates=2"],
     ["experiment=bandit", "trainer.minibatches=1"],
