@@ -25,6 +25,7 @@ run:
   progress: true
   plots: true
   compilation_cache: ~/.cache/gensp_jax/xla   # null disables JAX's persistent compile cache
+  program_cache: ~/.cache/gensp_jax/programs  # traced programs (jax.export): a rerun skips tracing; null disables
 
 mesh:                         # scale-out over devices (README: "Several devices and hosts")
   devices: 1                  # 1 | k (the first k devices) | all (every visible device, every host's)

@@ -32,7 +32,10 @@ def cache_dir(tmp_path_factory):
 
 
 def compose(overrides, run_dir, cache_dir):
-    cfg = cli.compose(list(overrides) + [f"run_dir={run_dir}", f"run.compilation_cache={cache_dir}"])
+    overrides = list(overrides) + [f"run_dir={run_dir}", f"run.compilation_cache={cache_dir}"]
+    if not any(o.startswith("run.program_cache=") for o in overrides):  # this session's programs
+        overrides.append(f"run.program_cache={cache_dir}_programs")
+    cfg = cli.compose(overrides)
     from omegaconf import OmegaConf
 
     config = OmegaConf.to_container(cfg, resolve=True)
@@ -92,6 +95,17 @@ def test_one_compile_per_run(finished_run):
     assert finished_run[1]["timing"]["n_train_compiles"] == 1
 
 
+def test_program_cache_rerun_equals_traced_run(tmp_path, cache_dir):
+    """A rerun that reads its traced programs from the cache reports what a traced run does."""
+    programs = str(tmp_path / "programs")
+    reports = [run_inprocess(TINY + [f"run.program_cache={p}"], str(tmp_path / f"run{i}"), cache_dir)
+               for i, p in enumerate(["null", programs, programs])]
+    assert [r["timing"]["program_cache"] for r in reports] == ["off", "miss", "hit"]
+    for r in reports:
+        del r["timing"]
+    assert reports[1] == reports[0] and reports[2] == reports[0]
+
+
 def test_compile_counter_sees_recompiles():
     f = jax.jit(lambda x: x * 2)
     x3, x4 = jnp.ones(3), jnp.ones(4)
@@ -139,6 +153,7 @@ def test_every_config_runs(overrides, tmp_path, cache_dir):
     for pop in ("generalist", "specialists"):
         assert jnp.isfinite(report["populations"][pop]["mean"])
     assert report["timing"]["n_train_compiles"] == 1
+    assert report["timing"]["program_cache"] in ("miss", "hit")  # every trainer's chunk exports
 
 
 def test_bc_from_trained_specialists(finished_run, tmp_path, cache_dir):

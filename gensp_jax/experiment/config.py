@@ -68,6 +68,7 @@ class RunConfig:
     progress: bool = True
     plots: bool = True
     compilation_cache: str | None = None
+    program_cache: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)

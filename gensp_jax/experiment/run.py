@@ -173,10 +173,30 @@ def evaluation_program(exp: Experiment, state, split: str = "train", episodes: i
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     spec = exp.spec
     key = jax.eval_shape(jax.random.PRNGKey, 0)
-    compiled = _eval_jit.lower(exp.generalist.act, exp.specialist.act, spec.env, spec.name, spec.train, family,
-                               policy_state(state.generalist), policy_state(state.specialists), key,
-                               episodes, is_linear(spec)).compile()
+    args = (spec.train, family, policy_state(state.generalist), policy_state(state.specialists), key)
+    statics = (exp.generalist.act, exp.specialist.act, spec.env, spec.name)
+    programs = program_cache(exp)
+    if programs is None:
+        compiled = _eval_jit.lower(*statics, *args, episodes, is_linear(spec)).compile()
+    else:
+        compiled = programs.compile(f"eval/{split}/{episodes}",
+                                    lambda *a: _eval_jit(*statics, *a, episodes, is_linear(spec)), args)
     return lambda gen_state, spec_states, key: compiled(spec.train, family, gen_state, spec_states, key)
+
+
+def program_cache(exp: Experiment):
+    """The run's `ProgramCache` (`run.program_cache`, keyed by its config without `run_dir`);
+    None when it is off, the run spans several devices or processes, or its family was
+    registered in `FAMILIES` by code outside this package."""
+    path = exp.cfg.run.program_cache
+    if not path or jax.process_count() > 1 or (exp.layout is not None and exp.layout.n_devices > 1):
+        return None
+    if not FAMILIES[exp.cfg.family].__module__.startswith("gensp_jax."):
+        return None  # a family registered from outside the package: its source is not in the key
+    from gensp_jax.experiment.programs import ProgramCache
+
+    context = {k: v for k, v in dataclasses.asdict(exp.cfg).items() if k != "run_dir"}
+    return ProgramCache(path, context)
 
 
 def population_returns(exp: Experiment, state: PopulationState, split: str = "train",
@@ -403,7 +423,14 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
                    exp.train_family.embodiment())
     ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
-    abstract = exp.abstract_state()
+    key = layout.put(jax.random.PRNGKey(cfg.seed))
+    programs = program_cache(exp)
+    if programs is None:
+        abstract = exp.abstract_state()
+        init = layout.jit_init(exp.trainer.init, abstract)
+    else:  # a rerun of this config skips tracing
+        init = programs.compile("init", exp.trainer.init, (key, family))
+        abstract = init.out_shapes
     if resuming and ckpt.latest_step() is not None:
         # Restored straight into this run's shardings, whatever the device count that wrote it.
         state, step = ckpt.restore(layout.abstract(abstract), config)
@@ -412,21 +439,25 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
                               f"update {step}; resume with the chunk size the run was started with")
         log(f"resuming {run_dir} from update {step}")
     else:
-        key = layout.put(jax.random.PRNGKey(cfg.seed))
-        state, step = layout.jit_init(exp.trainer.init, abstract)(key, family), 0
+        state, step = init(key, family), 0
     if primary:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump(config, f, indent=1)
         write_metrics(run_dir, read_metrics(run_dir, up_to_step=step))
-    chunk = layout.jit_chunk(make_chunk(exp.trainer, cfg.run.chunk_updates), abstract)
-    chunk = chunk.lower(state, family).compile()  # the run's one training compile
+    # The run's one training compile.
+    chunk_fn = make_chunk(exp.trainer, cfg.run.chunk_updates)
+    if programs is None:
+        chunk = layout.jit_chunk(chunk_fn, abstract).lower(state, family).compile()
+    else:
+        chunk = programs.compile(f"chunk/{cfg.run.chunk_updates}", chunk_fn, (state, family), donate_argnums=(0,))
     compile_s = time.perf_counter() - t0
     # Shapes only (one device, like the evaluation), taken before the loop donates the buffers.
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state)
     with ThreadPoolExecutor(1) as pool:  # the evaluation compiles while training runs
         program = pool.submit(evaluation_program, exp, shapes, "train")
         report = _loop(exp, state, step, chunk, ckpt, config, log, family, plotter, program)
-    report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start)
+    report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start,
+                            program_cache="off" if programs is None else chunk.status)
     if report["status"] == "finished" and primary:
         _write_report(run_dir, "report.json", report)
     return report

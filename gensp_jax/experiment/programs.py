@@ -1,0 +1,181 @@
+"""A persistent cache of traced programs: a rerun skips Python tracing and lowering.
+
+JAX's persistent compilation cache already skips the XLA compile of a program it has seen, but
+every run still traces the trainer in Python and lowers it to StableHLO first (about a second
+for the seed lab on a 2-core CPU, a fifth of the whole run). `ProgramCache.compile` stores each
+program as a `jax.export` artifact (serialized StableHLO) keyed by everything that determines
+it: the source of this package, the versions of jax, jaxlib, flax, optax and mujoco, the
+backend and device kind, the jax flags that change numerics, a caller-given context (the run's
+resolved config) and the avals and tree structure of the arguments. A hit deserializes the
+module and compiles it (a hit in the compilation cache too); a miss exports, stores and then
+does the same, so both paths run the same executable and give bitwise the same results.
+
+Single device only (the caller falls back to `jax.jit` on a mesh of several devices). Any
+failure to export, store or read an entry falls back to tracing: the cache can make a run
+faster, never wrong or broken.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import importlib.metadata
+import json
+import os
+import pickle
+import tempfile
+from typing import Any, Callable, Sequence
+
+import jax
+
+PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+_VERSIONED = ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "brax")
+_FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion",
+          "jax_threefry_partitionable", "jax_default_prng_impl")
+
+
+def source_digest(root: str = PACKAGE_DIR) -> str:
+    """sha256 of every source and model file of the package (`.py`, `.xml`), paths included."""
+    h = hashlib.sha256()
+    for d, dirs, files in sorted(os.walk(root)):
+        dirs.sort()
+        for name in sorted(files):
+            if name.endswith((".py", ".xml")):
+                path = os.path.join(d, name)
+                h.update(os.path.relpath(path, root).encode())
+                with open(path, "rb") as f:
+                    h.update(f.read())
+    return h.hexdigest()
+
+
+@functools.cache
+def _versions() -> dict:
+    out = {}
+    for name in _VERSIONED:
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def environment() -> dict:
+    """What, besides the source and the arguments, decides the program JAX traces and lowers."""
+    device = jax.devices()[0]
+    return {"versions": _versions(), "backend": jax.default_backend(), "device_kind": device.device_kind,
+            "flags": {f: str(getattr(jax.config, f, None)) for f in _FLAGS},
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
+
+
+def _signature(args) -> str:
+    """Tree structure and per-leaf (shape, dtype, weak_type) of `args` (arrays or
+    ShapeDtypeStructs): what jit specializes on, besides static values."""
+    leaves, tree = jax.tree.flatten(args)
+    avals = [(tuple(x.shape), str(x.dtype), bool(getattr(x, "weak_type", False))) for x in leaves]
+    return json.dumps([str(tree), avals])
+
+
+def _shape_of(x) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=getattr(x, "weak_type", False))
+
+
+@dataclasses.dataclass(frozen=True)
+class Program:
+    """A compiled program called with the pytrees it was compiled for. `out_shapes` is its
+    output as a tree of `ShapeDtypeStruct`s; `status` is how it was obtained: "hit" (read from
+    the cache, no tracing), "miss" (traced, exported and stored), "off" (plain `jax.jit`) or
+    "error: ..." (the cache failed; traced with plain `jax.jit`)."""
+
+    call: Callable
+    out_shapes: Any
+    status: str = "off"
+
+    def __call__(self, *args):
+        return self.call(*args)
+
+
+def compile_plain(fn: Callable, args: Sequence, donate_argnums: tuple[int, ...] = (), status: str = "off") -> Program:
+    """`jax.jit(fn)` lowered and compiled for `args` (arrays or ShapeDtypeStructs), no cache."""
+    compiled = jax.jit(fn, donate_argnums=donate_argnums).lower(*args).compile()
+    return Program(compiled, jax.tree.map(_shape_of, compiled.out_info), status)
+
+
+class ProgramCache:
+    """`directory/<key>.bin` (the serialized export) beside `<key>.tree` (the pickled output
+    structure). `context`: plain data naming the program's configuration (it must determine
+    every Python value the traced function closes over)."""
+
+    def __init__(self, directory: str, context: Any, source: str | None = None):
+        self.directory = os.path.expanduser(directory)
+        salt = {"source": source or source_digest(), "environment": environment(), "context": context}
+        self._salt = json.dumps(salt, sort_keys=True, default=str)
+
+    def key(self, name: str, args: Sequence) -> str:
+        return hashlib.sha256(f"{name}\n{self._salt}\n{_signature(args)}".encode()).hexdigest()[:32]
+
+    def compile(self, name: str, fn: Callable, args: Sequence, donate_argnums: tuple[int, ...] = ()) -> Program:
+        """`fn(*args)` compiled, through the cache: the first call of a program exports and stores
+        it, later ones (any process) skip the trace. `args`: arrays or ShapeDtypeStructs."""
+        args = tuple(args)
+        path = os.path.join(self.directory, self.key(name, args))
+        try:
+            entry = self._read(path)
+            hit = entry is not None
+            if not hit:
+                entry = self._export(fn, args)
+                self._write(path, *entry)
+            return _compile_exported(*entry, args, donate_argnums, "hit" if hit else "miss")
+        except Exception as e:  # noqa: BLE001 - an unusable cache must never cost the run
+            return compile_plain(fn, args, donate_argnums, status=f"error: {type(e).__name__}: {e}"[:300])
+
+    @staticmethod
+    def _export(fn: Callable, args: tuple):
+        leaves, in_tree = jax.tree.flatten(args)
+        out = []
+
+        def flat(*xs):
+            out_leaves, tree = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, xs)))
+            # The traced avals keep weak_type, which an export's out_avals drop.
+            out.append((tree, [_shape_of(jax.typeof(x)) for x in out_leaves]))
+            return out_leaves
+
+        exported = jax.export.export(jax.jit(flat))(*(_shape_of(x) for x in leaves))
+        return exported, out[-1]
+
+    @staticmethod
+    def _read(path: str):
+        try:
+            with open(path + ".bin", "rb") as f:
+                blob = f.read()
+            with open(path + ".tree", "rb") as f:
+                out_tree = pickle.load(f)
+        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+            return None
+        return jax.export.deserialize(bytearray(blob)), out_tree
+
+    def _write(self, path: str, exported, out_tree) -> None:
+        os.makedirs(self.directory, exist_ok=True)
+        # .tree first, .bin last, each by an atomic rename: a reader sees both or no .bin.
+        for suffix, data in ((".tree", pickle.dumps(out_tree)), (".bin", exported.serialize())):
+            fd, tmp = tempfile.mkstemp(dir=self.directory, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path + suffix)
+
+
+def _compile_exported(exported, out_tree, args: tuple, donate_argnums: tuple[int, ...], status: str) -> Program:
+    tree, shapes = out_tree
+    leaves = jax.tree.leaves(args)
+    # Donation is per argument; the exported program takes the flat leaves.
+    starts = [0]
+    for a in args:
+        starts.append(starts[-1] + len(jax.tree.leaves(a)))
+    donated = tuple(i for a in donate_argnums for i in range(starts[a], starts[a + 1]))
+    compiled = jax.jit(lambda *xs: exported.call(*xs), donate_argnums=donated).lower(
+        *(_shape_of(x) for x in leaves)).compile()
+
+    def call(*xs):
+        return jax.tree.unflatten(tree, compiled(*jax.tree.leaves(xs)))
+
+    return Program(call, jax.tree.unflatten(tree, shapes), status)
