@@ -124,7 +124,7 @@ def flatten_demos(demos, n_records: int) -> FlatDemos:
 # ----------------------------------------------------------------------------- flat behavior cloning
 
 
-def _bc_parts(cfg, env: Env, policy: PolicyConfig, n_max: int):
+def _bc_parts(env: Env, policy: PolicyConfig, n_max: int):
     n_actions = getattr(env, "n_actions", None)
     dist = Categorical(n_actions) if n_actions else Gaussian(env.act_dim)
     out_dim = n_actions or env.act_dim
@@ -149,7 +149,7 @@ def make_flat_bc(cfg, env: Env, policy: PolicyConfig, n_max: int):
     if cfg.batch_size:
         raise ValueError("trainer.batch_size: the flat sweep path clones on the full batch (0)")
     pop = make_population(bc.make_bc(cfg, env, policy, n_max), bc.make_bc(cfg, env, policy, n_max, True))
-    dist, gen_net, spec_net = _bc_parts(cfg, env, policy, n_max)
+    dist, gen_net, spec_net = _bc_parts(env, policy, n_max)
     weight = policy.head_penalty
 
     def gen_loss(params, family: TaskFamily, flat: FlatDemos):

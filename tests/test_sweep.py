@@ -234,6 +234,10 @@ def test_plan_splits_only_on_static_facts(tmp_path):
     assert len(sweep.plan(pts, "sequential")) == 2 and sweep.plan(pts, "sequential")[0].kind == "single"
     with pytest.raises(ConfigError, match="trainer.demos_total"):
         sweep.plan(sweep.make_points(str(tmp_path), base + ["family.n_tasks=3", "trainer.demos_total=64"]))
+    # Several embodiments: every point is its own program (the point vmap does not group lanes).
+    pts = sweep.make_points(str(tmp_path), ["experiment=reacher_multi", "family.n_tasks=4", "seed=0,1"])
+    assert [g.kind for g in sweep.plan(pts)] == ["single", "single"]
+    assert "several embodiments" in sweep.describe_plan(sweep.plan(pts))  # the reason is named
 
 
 def test_grid_follows_hydra_order():

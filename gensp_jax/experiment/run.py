@@ -496,12 +496,7 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, fam
     bar.close()
     train_s = time.perf_counter() - t0
     ckpt.close()
-    budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
-    if cfg.trainer_name == "bc":  # no env interaction: the data budget is the demonstrations
-        budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
-    if exp.demos_meta is not None:
-        budget["demos_per_task"] = exp.demos_meta["demos_per_task"]
-        budget["demo_records"] = int(np.sum(np.asarray(family.data.mask)))
+    budget = stated_budget(exp)
     steps_per_update = budget["env_steps_total"] // cfg.trainer.updates
     steps_this_session = (step - done_chunks * cfg.run.chunk_updates) * steps_per_update
     # The chunk was compiled ahead of time (one compile); anything compiled inside the loop
@@ -519,6 +514,19 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, fam
         except RuntimeError as e:  # a broken plot must not cost the report
             log(f"warning: {e}")
     return report
+
+
+def stated_budget(exp: Experiment) -> dict:
+    """The report's `budget`: the config's data budget over the run's updates (BC: the
+    demonstrations, no env interaction), with the demonstrations' counts where there are any."""
+    cfg = exp.cfg
+    budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
+    if cfg.trainer_name == "bc":
+        budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
+    if exp.demos_meta is not None:
+        budget["demos_per_task"] = exp.demos_meta["demos_per_task"]
+        budget["demo_records"] = int(np.sum(np.asarray(exp.train_family.data.mask)))
+    return budget
 
 
 def _write_report(run_dir: str, name: str, report: dict) -> None:

@@ -44,10 +44,9 @@ GROUPS_DIR = "_groups"
 
 @dataclasses.dataclass(frozen=True)
 class SweepPoint:
-    """One point: its swept overrides (`name` joins them), resolved config and validated cfg."""
+    """One point: its name (its swept overrides, joined), resolved config and validated cfg."""
 
     name: str
-    overrides: tuple[str, ...]
     config: dict
     cfg: ExperimentConfig
 
@@ -158,7 +157,7 @@ def make_points(sweep_dir: str, overrides: Sequence[str]) -> list[SweepPoint]:
         cfg = _hydra_compose(plain + list(combo) + [f"run_dir='{quoted}'"])
         config = OmegaConf.to_container(cfg, resolve=True)
         config.pop("hydra", None)
-        points.append(SweepPoint(name, tuple(combo), config, validate(config)))
+        points.append(SweepPoint(name, config, validate(config)))
     if len({p.name for p in points}) != len(points):
         raise ConfigError("hydra.sweeper.params", "two points share a name; each key may appear once")
     for p in points:
@@ -190,8 +189,9 @@ def demo_records(cfg: ExperimentConfig, spec) -> tuple[int, int]:
     return sum(counts) * spec.env.horizon, max(counts) * spec.env.horizon
 
 
-def _leaf_shapes(tree, drop_leading: bool) -> list:
-    return [list(np.shape(x)[1:] if drop_leading else np.shape(x)) for x in jax.tree.leaves(tree)]
+def _task_shapes(tree) -> list:
+    """The per-task shape of every leaf of a `[N, ...]` tree."""
+    return [list(np.shape(x)[1:]) for x in jax.tree.leaves(tree)]
 
 
 def signature(point: SweepPoint) -> tuple[dict, dict]:
@@ -214,8 +214,9 @@ def signature(point: SweepPoint) -> tuple[dict, dict]:
     static = {**ident, "env": repr(spec.env), "family_name": cfg.family,
               "chunk_updates": cfg.run.chunk_updates, "eval": dataclasses.asdict(cfg.eval),
               "path": "flat_bc" if flat else "vmap",
-              "task_params": _leaf_shapes(spec.train.params, drop_leading=True),
-              "descriptor": list(spec.train.descriptor.shape[1:])}
+              "task_params": _task_shapes(spec.train.params),
+              "descriptor": list(spec.train.descriptor.shape[1:]),
+              "embodiments": spec.train.groups}  # tasks per embodiment; None: one embodiment
     if not flat:
         static["n_tasks"] = spec.train.n_tasks
     if cfg.trainer_name in ("bc", "bc_rl"):
@@ -253,7 +254,14 @@ def plan(points: Sequence[SweepPoint], path: str = "auto") -> list[Group]:
     groups = []
     for key, members in by_static.items():
         static = json.loads(key)
-        runs = _split_by_records(members, traced) if static["path"] == "flat_bc" else [members]
+        if static["embodiments"] is not None:
+            # Several embodiments step as separate batches per point; the point-vmapped
+            # programs do not group lanes, so each such point is its own program.
+            runs = [[p] for p in members]
+        elif static["path"] == "flat_bc":
+            runs = _split_by_records(members, traced)
+        else:
+            runs = [members]
         for run in runs:
             kind = static["path"] if len(run) > 1 else "single"
             n_max = max(traced[p.name]["n_tasks"] for p in run)
@@ -292,6 +300,9 @@ def describe_plan(groups: Sequence[Group], requested: str = "auto") -> str:
         return head
     if requested == "sequential":
         return f"sequential path (requested): {n_points} points, one program each"
+    if not vm and any(g.signature["embodiments"] is not None for g in groups):
+        return (f"sequential path: {n_points} points, one program each (a family of several "
+                "embodiments is not vmapped over points)")
     if not vm:
         why = split_reasons(groups)
         return (f"sequential path: {n_points} points, one program each"
@@ -587,18 +598,6 @@ def evaluate_group(group: Group, exps, states) -> list[dict]:
     return reports
 
 
-def point_budget(exp) -> dict:
-    """The stated budget of a point (as `run.train` states it)."""
-    cfg, family = exp.cfg, exp.train_family
-    budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
-    if cfg.trainer_name == "bc":
-        budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
-    if exp.demos_meta is not None:
-        budget["demos_per_task"] = exp.demos_meta["demos_per_task"]
-        budget["demo_records"] = int(np.sum(np.asarray(family.data.mask)))
-    return budget
-
-
 def write_point(point: SweepPoint, exp, state, step: int, reports: dict, timing: dict) -> None:
     """A point's run directory as `train` leaves it: checkpoint, demos, report(s), plots."""
     from gensp_jax.experiment.checkpoint import Checkpointer
@@ -612,7 +611,7 @@ def write_point(point: SweepPoint, exp, state, step: int, reports: dict, timing:
     ckpt = Checkpointer(run_dir, keep=exp.cfg.run.keep_checkpoints)
     ckpt.save(step, state, point.config)
     ckpt.close()
-    budget = point_budget(exp)
+    budget = run_mod.stated_budget(exp)
     share = 1.0 / timing["points_in_program"]
     t = {**timing, "train_s": timing["group_train_s"] * share, "compile_s": timing["group_compile_s"] * share,
          "env_steps": budget["env_steps_total"],
