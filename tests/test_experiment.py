@@ -95,15 +95,17 @@ def test_one_compile_per_run(finished_run):
     assert finished_run[1]["timing"]["n_train_compiles"] == 1
 
 
-def test_program_cache_rerun_equals_traced_run(tmp_path, cache_dir):
-    """A rerun that reads its traced programs from the cache reports what a traced run does."""
-    programs = str(tmp_path / "programs")
-    reports = [run_inprocess(TINY + [f"run.program_cache={p}"], str(tmp_path / f"run{i}"), cache_dir)
-               for i, p in enumerate(["null", programs, programs])]
-    assert [r["timing"]["program_cache"] for r in reports] == ["off", "miss", "hit"]
-    for r in reports:
+def test_program_cache_rerun_equals_traced_run(finished_run, tmp_path, cache_dir):
+    """A rerun that reads its traced programs from the cache (`finished_run` stored them; plots
+    and progress are host-side, not part of the key) reports what a traced run does."""
+    first = json.load(open(os.path.join(finished_run[0], "report.json")))
+    hit = run_inprocess(TINY, str(tmp_path / "hit"), cache_dir)
+    traced = run_inprocess(TINY + ["run.program_cache=null"], str(tmp_path / "traced"), cache_dir)
+    assert [r["timing"]["program_cache"] for r in (hit, traced)] == ["hit", "off"]
+    assert first["timing"]["program_cache"] in ("miss", "hit")
+    for r in (first, hit, traced):
         del r["timing"]
-    assert reports[1] == reports[0] and reports[2] == reports[0]
+    assert hit == traced and first == traced
 
 
 def test_compile_counter_sees_recompiles():

@@ -185,7 +185,8 @@ def evaluation_program(exp: Experiment, state, split: str = "train", episodes: i
 
 
 def program_cache(exp: Experiment):
-    """The run's `ProgramCache` (`run.program_cache`, keyed by its config without `run_dir`);
+    """The run's `ProgramCache` (`run.program_cache`, keyed by its config without `run_dir` and
+    the host-side `run` settings);
     None when it is off, the run spans several devices or processes, or its family was
     registered in `FAMILIES` by code outside this package."""
     path = exp.cfg.run.program_cache
@@ -195,7 +196,8 @@ def program_cache(exp: Experiment):
         return None  # a family registered from outside the package: its source is not in the key
     from gensp_jax.experiment.programs import ProgramCache
 
-    context = {k: v for k, v in dataclasses.asdict(exp.cfg).items() if k != "run_dir"}
+    context = {k: v for k, v in dataclasses.asdict(exp.cfg).items() if k not in ("run_dir", "run")}
+    context["chunk_updates"] = exp.cfg.run.chunk_updates  # the rest of `run` is host-side only
     return ProgramCache(path, context)
 
 
