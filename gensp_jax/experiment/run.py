@@ -185,10 +185,9 @@ def evaluation_program(exp: Experiment, state, split: str = "train", episodes: i
 
 
 def program_cache(exp: Experiment):
-    """The run's `ProgramCache` (`run.program_cache`, keyed by its config without `run_dir` and
-    the host-side `run` settings);
-    None when it is off, the run spans several devices or processes, or its family was
-    registered in `FAMILIES` by code outside this package."""
+    """The run's `ProgramCache` (`run.program_cache`), keyed by its config less `run_dir` and the
+    host-side `run` settings. None when it is off, the run spans several devices or processes,
+    or its family was registered in `FAMILIES` by code outside this package."""
     path = exp.cfg.run.program_cache
     if not path or jax.process_count() > 1 or (exp.layout is not None and exp.layout.n_devices > 1):
         return None
