@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# One device-tool call's worth of GPU measurements (see benchmarks/RESULTS.md), each part under
+# its own time limit so a slow part cannot cost the rest. Usage on the GPU machine, after the
+# wheels are installed (../shared/gpu/README.md): bash benchmarks/gpu_batch.sh PART... with
+# PART in diffrollout, diffrollout_graphs, ppo, mjx_raw, mjx_ppo, sweep; output under $OUT.
+set -u
+OUT=${OUT:-/tmp/out}
+mkdir -p "$OUT"
+export XLA_PYTHON_CLIENT_PREALLOCATE=false
+WHILE_GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+for part in "$@"; do
+  echo "=== $part ($(date +%T))"
+  case $part in
+    diffrollout) timeout 150 python3 benchmarks/bench_diffrollout.py --sizes lab,large --remat 0,1 --unroll 1,5 \
+        --repeats 3 --out "$OUT" ;;
+    diffrollout_graphs) XLA_FLAGS="$WHILE_GRAPHS" timeout 120 python3 benchmarks/bench_diffrollout.py \
+        --sizes large --remat 1 --unroll 1,5 --repeats 3 --out "$OUT/while_graphs" ;;
+    ppo) timeout 200 python3 benchmarks/bench_ppo.py --sizes lab,large --repeats 2 --out "$OUT" ;;
+    mjx_raw) timeout 240 python3 benchmarks/bench_mjx.py --families pendulum,cartpole,reacher,reacher_multi,hopper \
+        --lanes 4096,32768 --steps 200 --skip ours,brax --out "$OUT" ;;
+    mjx_ppo) timeout 420 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
+        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
+        --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --out "$OUT" ;;
+    sweep) timeout 300 python3 benchmarks/bench_sweep.py --n-tasks 1,4,16,64 --out "$OUT" ;;
+    *) echo "unknown part $part" ;;
+  esac 2>&1 | grep -v -i "warning" | tail -25
+done
