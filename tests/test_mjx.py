@@ -289,6 +289,7 @@ def test_reacher_multi_end_to_end(trainer, tmp_path):
     config = OmegaConf.to_container(compose(overrides + [f"run_dir={run_dir}"]), resolve=True)
     report = train(validate(config), config, log=lambda *a: None)
     assert report["timing"]["n_train_compiles"] == 1
+    assert report["timing"]["program_cache"] in ("miss", "hit")  # the grouped MJX programs export
     arms = report["embodiments"]
     assert [(e["embodiment"], e["tasks"]) for e in arms] == [("reacher2", [0, 1]), ("reacher3", [2, 3])]
     assert all(np.isfinite(e["generalist_mean"]) and np.isfinite(e["specialists_mean"]) for e in arms)
