@@ -198,6 +198,14 @@ def test_config_groups_cover_all_files():
     assert {"seed_lab", "joint_lqr"} <= set(groups["experiment"])
 
 
+@pytest.mark.parametrize("name", cli.config_groups()["experiment"])
+def test_every_experiment_config_validates(name, tmp_path):
+    """Every experiment file composes into a valid config (the physics ones train in the slow
+    tests and RESULTS.md; the linear ones also run in test_every_config_runs)."""
+    exp_cfg, config = compose([f"experiment={name}"], str(tmp_path / "run"), str(tmp_path / "cache"))
+    assert exp_cfg.name == name == config["name"]
+
+
 BAD = [
     (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, pendulum, reacher, reacher_multi, scalar_linear"),
     (["policy=nope"], "policy: unknown 'nope'"),
