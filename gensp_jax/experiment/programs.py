@@ -4,9 +4,10 @@ JAX's persistent compilation cache already skips the XLA compile of a program it
 every run still traces the trainer in Python and lowers it to StableHLO first (about a second
 for the seed lab on a 2-core CPU, a fifth of the whole run). `ProgramCache.compile` stores each
 program as a `jax.export` artifact (serialized StableHLO) keyed by everything that determines
-it: the source of this package, the versions of jax, jaxlib, flax, optax and mujoco, the
-backend and device kind, the jax flags that change numerics, a caller-given context (the run's
-resolved config) and the avals and tree structure of the arguments. A hit deserializes the
+it: the source of this package, the versions of jax, jaxlib, flax, optax, numpy, mujoco, mjx
+and brax, the backend and device kind, the jax flags and XLA_FLAGS that change numerics, a
+caller-given context (the run's config less its host-side settings) and the avals and tree
+structure of the arguments. A hit deserializes the
 module and compiles it (a hit in the compilation cache too); a miss exports, stores and then
 does the same, so both paths run the same executable and give bitwise the same results.
 
@@ -38,8 +39,7 @@ _FLAGS = ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_prom
 def source_digest(root: str = PACKAGE_DIR) -> str:
     """sha256 of every source and model file of the package (`.py`, `.xml`), paths included."""
     h = hashlib.sha256()
-    for d, dirs, files in sorted(os.walk(root)):
-        dirs.sort()
+    for d, _, files in sorted(os.walk(root)):
         for name in sorted(files):
             if name.endswith((".py", ".xml")):
                 path = os.path.join(d, name)
