@@ -267,3 +267,15 @@ def test_fits_recover_the_lessons_model():
     assert fits["specialists"]["power_law"]["alpha_N"] == pytest.approx(0.5)
     assert fits["specialists"]["power_law"]["alpha_n"] == pytest.approx(-0.5)
     assert fits["generalist"]["power_law"]["alpha_N"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_seed_stats_use_student_t():
+    """The 95% half-width over k seeds is t_{0.975, k-1} * s / sqrt(k); the quantiles are
+    checked against the printed table (4.303 for 2 dof, 2.042 for 30)."""
+    seed_stats = sweep_report.seed_stats
+    s = seed_stats([1.0, 2.0, 3.0])  # mean 2, std 1
+    assert s["mean"] == 2.0 and s["std"] == pytest.approx(1.0)
+    assert s["ci95"] == pytest.approx(4.303 / np.sqrt(3), rel=1e-4)
+    x = np.arange(31.0)
+    assert seed_stats(x)["ci95"] == pytest.approx(2.042 * x.std(ddof=1) / np.sqrt(31), rel=1e-3)
+    assert seed_stats([5.0])["ci95"] == 0.0

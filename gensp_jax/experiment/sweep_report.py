@@ -35,13 +35,6 @@ import os
 import numpy as np
 
 POPS = ("generalist", "specialists")
-# Two-sided 95% Student t quantiles by degrees of freedom (1..10); 1.96 beyond.
-# Student t 0.975 quantiles by degrees of freedom (scipy is not a dependency); beyond 30 the
-# normal 1.96 is within 4%.
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
-       11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093,
-       20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060, 26: 2.056, 27: 2.052, 28: 2.048,
-       29: 2.045, 30: 2.042}
 
 
 def _read(path):
@@ -147,7 +140,9 @@ def seed_stats(values) -> dict:
     k = x.size
     std = float(x.std(ddof=1)) if k > 1 else 0.0
     se = std / math.sqrt(k) if k > 1 else 0.0
-    t = T95.get(k - 1, 1.96)
+    from scipy.stats import t as student_t  # ~0.8 s to import: only when a study is written
+
+    t = float(student_t.ppf(0.975, k - 1)) if k > 1 else 0.0
     out = {"mean": float(x.mean()), "std": std, "se": se, "ci95": t * se if k > 1 else 0.0, "n_seeds": k}
     if np.all(x > 0):  # log-scale statistics: the geometric mean and its 95% t-interval
         lx = np.log(x)
