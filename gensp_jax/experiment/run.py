@@ -424,15 +424,9 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
                    exp.train_family.embodiment())
     ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
-    key = layout.put(jax.random.PRNGKey(cfg.seed))
     programs = program_cache(exp)
-    if programs is None:
-        abstract = exp.abstract_state()
-        init = layout.jit_init(exp.trainer.init, abstract)
-    else:  # a rerun of this config skips tracing
-        init = programs.compile("init", exp.trainer.init, (key, family))
-        abstract = init.out_shapes
     if resuming and ckpt.latest_step() is not None:
+        abstract = exp.abstract_state()
         # Restored straight into this run's shardings, whatever the device count that wrote it.
         state, step = ckpt.restore(layout.abstract(abstract), config)
         if step % cfg.run.chunk_updates:
@@ -440,7 +434,13 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
                               f"update {step}; resume with the chunk size the run was started with")
         log(f"resuming {run_dir} from update {step}")
     else:
-        state, step = init(key, family), 0
+        key, step = layout.put(jax.random.PRNGKey(cfg.seed)), 0
+        if programs is None:
+            abstract = exp.abstract_state()
+            state = layout.jit_init(exp.trainer.init, abstract)(key, family)
+        else:  # a rerun of this config skips tracing
+            init = programs.compile("init", exp.trainer.init, (key, family))
+            abstract, state = init.out_shapes, init(key, family)
     if primary:
         with open(os.path.join(run_dir, "config.json"), "w") as f:
             json.dump(config, f, indent=1)
