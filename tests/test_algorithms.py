@@ -69,6 +69,24 @@ def test_tanh_gaussian_log_prob_is_change_of_variables():
     assert float(dist.log_prob(out, u, jnp.array([0.1]))[0]) == pytest.approx(float(base[0]) - np.log(a_prime), rel=1e-5)
 
 
+@pytest.mark.parametrize("log_std", ["state_independent", "state_dependent"])
+def test_init_log_std_sets_the_initial_std_of_either_parametrization(log_std):
+    """The actor's last layer starts at variance scale 0.01 over tanh features (|h| <= 1), so a
+    state-dependent log-std output starts within std 0.1 of 0 and the offset puts it at
+    init_log_std, like the state-independent parameter (without it, it would start at 0)."""
+    from gensp_jax.train.ppo import make_networks
+
+    spec = scalar_linear(n_tasks=2, horizon=5)
+    cfg = PPOConfig(log_std=log_std, init_log_std=-0.7)
+    init, apply, dist = make_networks(PolicyConfig(context="descriptor", head_hidden=(16,)), spec.env, 2, False, cfg)
+    params = init(jax.random.PRNGKey(0), jnp.zeros((1,)), jnp.zeros((), jnp.int32), spec.train.descriptor[0])
+    obs = jax.random.normal(jax.random.PRNGKey(1), (32, 1))
+    out, _ = apply(params, obs, jnp.zeros(32, jnp.int32), jnp.broadcast_to(spec.train.descriptor[0], (32,) + spec.train.descriptor.shape[1:]))
+    _, ls = dist.split(out, params.get("log_std"))
+    assert float(jnp.max(jnp.abs(ls + 0.7))) < 0.3          # 3 sigma
+    assert float(jnp.abs(jnp.mean(ls) + 0.7)) < 0.1
+
+
 def test_per_task_advantage_normalization():
     adv = jnp.array([[1.0, 100.0, 3.0, 300.0]])  # lanes 0, 2 are task 0; lanes 1, 3 task 1
     out = normalize_advantages(adv, jnp.array([0, 1, 0, 1]), 2, "per_task")

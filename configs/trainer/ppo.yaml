@@ -12,7 +12,7 @@ clip_eps: 0.2
 vf_coef: 0.5
 ent_coef: 0.0
 log_std: state_independent     # state_independent | state_dependent
-init_log_std: -1.0
+init_log_std: -1.0             # the initial log std (state_dependent: added to the net's output)
 tanh: false                    # squash Gaussian actions to [-action_scale, action_scale]
 action_scale: 1.0
 share_encoder: false           # critic as a second head on the actor's encoder

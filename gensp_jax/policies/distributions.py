@@ -4,7 +4,8 @@ categorical, estimates the tanh-Gaussian's entropy by sampling, and has no actio
 which the multi-embodiment families need (masked dimensions must not reach the loss or
 entropy).
 
-Gaussian: `out [..., 2 act_dim]` = (mean, log_std) for a state-dependent std, or `out
+Gaussian: `out [..., 2 act_dim]` = (mean, log_std - log_std_offset) for a state-dependent std
+(the offset sets the initial std of a network whose output starts near 0), or `out
 [..., act_dim]` plus a learned `log_std [act_dim]` for a state-independent one. With `tanh`, the
 sampled pre-activation u is squashed a = scale tanh(u); log-probs are of u with the change of
 variables, entropies are of the Gaussian on u (a standard surrogate: the tanh term has no
@@ -31,10 +32,12 @@ class Gaussian:
     scale: float = 1.0
     min_log_std: float = -5.0
     max_log_std: float = 2.0
+    log_std_offset: float = 0.0
 
     def split(self, out, log_std=None):
         mean = out[..., : self.act_dim]
-        ls = out[..., self.act_dim:] if log_std is None else jnp.broadcast_to(log_std, mean.shape)
+        ls = (out[..., self.act_dim:] + self.log_std_offset if log_std is None
+              else jnp.broadcast_to(log_std, mean.shape))
         return mean, jnp.clip(ls, self.min_log_std, self.max_log_std)
 
     def sample(self, key, out, log_std=None):

@@ -119,11 +119,14 @@ class Transition:
 
 
 def distribution_for(env: Env, cfg: PPOConfig):
-    """Categorical for envs with `n_actions`, else a (tanh-)Gaussian over `act_dim`."""
+    """Categorical for envs with `n_actions`, else a (tanh-)Gaussian over `act_dim`. With a
+    state-dependent std, `init_log_std` is added to the network's log-std output (which starts
+    near 0), so both parametrizations start from the same std."""
     n_actions = getattr(env, "n_actions", None)
     if n_actions:
         return Categorical(n_actions)
-    return Gaussian(env.act_dim, tanh=cfg.tanh, scale=cfg.action_scale)
+    offset = cfg.init_log_std if cfg.log_std == "state_dependent" else 0.0
+    return Gaussian(env.act_dim, tanh=cfg.tanh, scale=cfg.action_scale, log_std_offset=offset)
 
 
 def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
