@@ -156,13 +156,14 @@ def brax_ppo(args, name: str, horizon: int) -> dict:
             "total_s": total, "curve": [(s, t - t_first, r) for s, t, r in marks]}
 
 
-def write(name: str, payload: dict, out: str):
+def write(name: str, payload: dict, out: str, quiet: bool = False):
     os.makedirs(out, exist_ok=True)
     path = os.path.join(out, f"mjx_{name}_{jax.default_backend()}.json")
     with open(path, "w") as f:
         json.dump({"backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
                    "jax": jax.__version__, **payload}, f, indent=1)
-    print(f"wrote {path}")
+    if not quiet:
+        print(f"wrote {path}")
 
 
 def main():
@@ -189,17 +190,23 @@ def main():
     skip = set(filter(None, args.skip.split(",")))
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
     if "raw" not in skip:
-        rows = [raw_throughput(f, int(n), args.steps, args.repeats)
-                for f in args.families.split(",") for n in args.lanes.split(",")]
+        rows = []
         print(f"{'family':>18} {'lanes':>6} {'compile s':>9} {'env-steps/s':>12} {'phys-steps/s':>12}")
-        for r in rows:
-            print(f"{r['family']:>18} {r['lanes']:>6} {r['compile_s']:>9.1f} {r['env_steps_per_s']:>12.3g} "
-                  f"{r['physics_steps_per_s']:>12.3g}")
+        for f in args.families.split(","):
+            for n in args.lanes.split(","):
+                r = raw_throughput(f, int(n), args.steps, args.repeats)
+                rows.append(r)
+                print(f"{r['family']:>18} {r['lanes']:>6} {r['compile_s']:>9.1f} {r['env_steps_per_s']:>12.3g} "
+                      f"{r['physics_steps_per_s']:>12.3g}", flush=True)
+                write("raw", {"rows": rows}, args.out, quiet=True)  # a run cut short keeps its rows
         write("raw", {"rows": rows}, args.out)
     rows = []
+    ppo_payload = lambda rows: {"ppo_env": args.ppo_env, "horizon": args.horizon, "threshold": args.threshold,
+                                "rows": rows}
     if "ours" not in skip:
         spec = FAMILIES[args.ppo_env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
         rows.append(ours(args, spec))
+        write("ppo", ppo_payload(rows), args.out, quiet=True)  # kept if brax's run is cut short
     if "brax" not in skip:
         rows.append(brax_ppo(args, args.ppo_env, args.horizon))
     if rows:
@@ -208,8 +215,7 @@ def main():
             t = r["time_to_threshold_s"]
             print(f"{r['trainer']:>18} {r['lanes']:>6} {r['n_tasks']:>3} {r['compile_s']:>9.1f} "
                   f"{r['env_steps_per_s']:>12.3g} {('%.1f s' % t) if t is not None else 'not reached':>10}")
-        write("ppo", {"ppo_env": args.ppo_env, "horizon": args.horizon, "threshold": args.threshold,
-                      "rows": rows}, args.out)
+        write("ppo", ppo_payload(rows), args.out)
 
 
 if __name__ == "__main__":
