@@ -208,22 +208,27 @@ def test_bad_physics_config_is_one_line():
         build(validate({**base, "family": {"name": "reacher", "n_links": 4}}))
 
 
-def test_masked_action_dims_have_no_effect_on_ppo_loss():
-    """Padded action dims (act_mask 0): whatever the sampled value or the network's output there,
-    the PPO loss, its gradient and the entropy are unchanged (multi-embodiment families)."""
+@pytest.mark.parametrize("state_dependent", [False, True])
+def test_masked_action_dims_have_no_effect_on_ppo_loss(state_dependent):
+    """Padded action dims (act_mask 0): whatever the sampled value or the network's output there
+    (mean, and log std when the std is an output), the PPO loss, its gradient and the entropy
+    are unchanged (multi-embodiment families)."""
     from gensp_jax.policies.distributions import Gaussian
     from gensp_jax.train.ppo import PPOConfig, ppo_loss
 
-    dist, cfg = Gaussian(3), PPOConfig(ent_coef=0.1)
+    dist, cfg = Gaussian(3, log_std_offset=-0.5 if state_dependent else 0.0), PPOConfig(ent_coef=0.1)
     mask = jnp.array([[1.0, 1.0, 0.0]] * 4)
     key_o, key_a = jax.random.split(jax.random.PRNGKey(5))
-    base_out = jax.random.normal(key_o, (4, 3))
+    base_out = jax.random.normal(key_o, (4, 6 if state_dependent else 3))
 
     def apply(params, obs, tid, desc, time):
         return params["out"] + 0.0 * obs[:, :1], jnp.zeros(obs.shape[0])
 
     def loss(pad_out, pad_action):
-        params = {"out": base_out.at[:, 2].set(pad_out), "log_std": jnp.array([-0.5, -0.5, 3.0 * pad_out[0]])}
+        if state_dependent:  # columns 2 and 5: the padded dim's mean and log std
+            params = {"out": base_out.at[:, 2].set(pad_out).at[:, 5].set(3.0 * pad_out)}
+        else:
+            params = {"out": base_out.at[:, 2].set(pad_out), "log_std": jnp.array([-0.5, -0.5, 3.0 * pad_out[0]])}
         action = jax.random.normal(key_a, (4, 3)).at[:, 2].set(pad_action)
         batch = {"obs": jnp.ones((4, 2)), "task_id": jnp.zeros(4, jnp.int32), "descriptor": jnp.zeros((4, 1)),
                  "action": action, "log_prob": jnp.full(4, -2.0), "advantage": jnp.array([1.0, -1.0, 0.5, 0.2]),
