@@ -6,11 +6,12 @@ Three tables in one call (each also in `benchmarks/results/mjx_*_<backend>.json`
 2. ppo: our PPO (generalist + N vmapped specialists in one program, N = `--n-tasks`) on the brax
    adapter's family of `--ppo-env` against `brax.training.agents.ppo.train` on the same brax env
    with the same number of parallel envs (our lanes, both populations), episode length and
-   minibatching. env-steps/s for ours: timed jitted chunks after an ahead-of-time compile; for
-   brax: between its first and last progress callback (compile and evaluation excluded as far
-   as brax allows: its evals run inside that span, so brax's figure is a lower bound).
-3. threshold: wall-clock seconds (after compile) until the generalist's training return
-   (undiscounted: the family runs with gamma 1) / brax's eval return first reaches
+   minibatching. env-steps/s for ours: the median timed jitted chunk after an ahead-of-time
+   compile; for brax: the median rate between consecutive progress callbacks (steady state:
+   the first intervals hold the compile of its training step; each holds one of its evals).
+3. threshold: env steps, and wall-clock seconds from the first timed chunk / brax's first
+   progress call (brax's includes its training compile), until the generalist's training
+   return (undiscounted: the family runs with gamma 1) / brax's eval return first reaches
    `--threshold`.
 
 brax's trainers call `jax.device_put_replicated`, removed in jax 0.10 (google/brax#671):
@@ -111,8 +112,10 @@ def ours(args, spec) -> dict:
             if len(times) >= 3:
                 break
     t = statistics.median(times[1:] or times)
+    steps = next((s for s, _, r in curve if r >= args.threshold), None)
     return {"trainer": "ours (gen + spec)", "lanes": 2 * n * per_task, "n_tasks": n, "compile_s": compile_s,
-            "env_steps_per_s": steps_per_call / t, "time_to_threshold_s": reached, "curve": curve}
+            "env_steps_per_s": steps_per_call / t, "time_to_threshold_s": reached, "steps_to_threshold": steps,
+            "curve": curve}
 
 
 def brax_shim():
@@ -150,9 +153,13 @@ def brax_ppo(args, name: str, horizon: int) -> dict:
               num_evals=args.brax_evals, num_eval_envs=128, seed=0, progress_fn=progress)
     total = time.perf_counter() - t0
     (s0, t_first, _), (s1, t_last, _) = marks[0], marks[-1]
-    reached = next((t - t_first for s, t, r in marks if r >= args.threshold), None)
-    return {"trainer": "brax ppo", "lanes": lanes, "n_tasks": 1, "compile_s": t_first - t0,
-            "env_steps_per_s": (s1 - s0) / max(t_last - t_first, 1e-9), "time_to_threshold_s": reached,
+    # Steady state: the median rate between consecutive progress calls. The first intervals also
+    # hold the compile of brax's training step (its first call comes after the first eval).
+    rates = [(b[0] - a[0]) / max(b[1] - a[1], 1e-9) for a, b in zip(marks, marks[1:])]
+    reached = next(((s, t - t_first) for s, t, r in marks if r >= args.threshold), (None, None))
+    return {"trainer": "brax ppo", "lanes": lanes, "n_tasks": 1, "compile_s": marks[1][1] - t0 if len(marks) > 1 else None,
+            "env_steps_per_s": statistics.median(rates), "env_steps_per_s_incl_compile": (s1 - s0) / max(t_last - t_first, 1e-9),
+            "time_to_threshold_s": reached[1], "steps_to_threshold": reached[0],
             "total_s": total, "curve": [(s, t - t_first, r) for s, t, r in marks]}
 
 
@@ -210,11 +217,13 @@ def main():
     if "brax" not in skip:
         rows.append(brax_ppo(args, args.ppo_env, args.horizon))
     if rows:
-        print(f"{'trainer':>18} {'lanes':>6} {'N':>3} {'compile s':>9} {'env-steps/s':>12} {'t->' + str(args.threshold):>10}")
+        print(f"{'trainer':>18} {'lanes':>6} {'N':>3} {'compile s':>9} {'env-steps/s':>12} "
+              f"{'t->' + str(args.threshold):>11} {'steps->':>9}")
         for r in rows:
-            t = r["time_to_threshold_s"]
-            print(f"{r['trainer']:>18} {r['lanes']:>6} {r['n_tasks']:>3} {r['compile_s']:>9.1f} "
-                  f"{r['env_steps_per_s']:>12.3g} {('%.1f s' % t) if t is not None else 'not reached':>10}")
+            t, n_steps = r["time_to_threshold_s"], r["steps_to_threshold"]
+            print(f"{r['trainer']:>18} {r['lanes']:>6} {r['n_tasks']:>3} {r['compile_s'] or 0:>9.1f} "
+                  f"{r['env_steps_per_s']:>12.3g} {('%.1f s' % t) if t is not None else 'not reached':>11} "
+                  f"{('%.3g' % n_steps) if n_steps is not None else '-':>9}")
         write("ppo", ppo_payload(rows), args.out)
 
 

@@ -43,6 +43,8 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
     embodiment (`tasks.embodiment`): each group's specialists are that trainer vmapped over the
     group's tasks, all groups in the same program, their states stacked on one `[N]` axis.
     spmd_axis_name: see `vmap_trainer`.
+    Trainers whose `parts` can update two populations together (PPO: one rollout over both
+    populations' lanes, `ppo.collect_together`) do so for a family of one embodiment on one device.
     """
     per_group = (specialist,) if isinstance(specialist, Trainer) else tuple(specialist)
     vmapped = tuple(vmap_trainer(t, spmd_axis_name) for t in per_group)
@@ -62,11 +64,17 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
         return PopulationState(generalist=generalist.init(key_gen, family), specialists=spec)
 
     def update(state: PopulationState, family: TaskFamily):
-        gen, gen_metrics = generalist.update(state.generalist, family)
-        singles = family.singletons()
-        parts = [t.update(task_slice(state.specialists, a, b), task_slice(singles, a, b))
-                 for t, a, b in groups(family)]
-        spec, spec_metrics = concat_groups([p[0] for p in parts]), concat_groups([p[1] for p in parts])
+        together = None
+        if len(per_group) == 1 and hasattr(generalist.parts, "update_with"):
+            together = generalist.parts.update_with(per_group[0].parts, state.generalist, state.specialists, family)
+        if together is not None:  # one rollout for both populations (PPO: ppo.collect_together)
+            (gen, gen_metrics), (spec, spec_metrics) = together
+        else:
+            gen, gen_metrics = generalist.update(state.generalist, family)
+            singles = family.singletons()
+            parts = [t.update(task_slice(state.specialists, a, b), task_slice(singles, a, b))
+                     for t, a, b in groups(family)]
+            spec, spec_metrics = concat_groups([p[0] for p in parts]), concat_groups([p[1] for p in parts])
         return (PopulationState(generalist=gen, specialists=spec),
                 {"generalist": gen_metrics, "specialists": spec_metrics})
 

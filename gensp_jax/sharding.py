@@ -117,6 +117,11 @@ def no_sharding(tree, axis: int = 0):
     return tree
 
 
+def is_unsharded(shard) -> bool:
+    """Whether a `shard_lanes` leaves every lane on one device (no mesh, or a mesh of one)."""
+    return shard is no_sharding or (isinstance(shard, LaneSharding) and shard.mesh.size == 1)
+
+
 @dataclasses.dataclass(frozen=True)
 class Layout:
     """A mesh and where each part of the population state lives on it."""

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gensp_jax import PolicyConfig, scalar_linear, vmap_trainer
+from gensp_jax import PolicyConfig, make_population, scalar_linear, vmap_trainer
 from gensp_jax import evaluate as ev
 from gensp_jax.oracles import lqr
 from gensp_jax.policies.distributions import Categorical, Gaussian
@@ -128,6 +128,42 @@ def test_vmapped_ppo_specialists_equal_solo_runs():
         for _ in range(3):
             solo, _ = jax.jit(one.update)(solo, fam.take(jnp.array([i])).replace(task_ids=jnp.zeros(1, jnp.int32)))
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=2e-5), state.params, solo.params)
+
+
+class _CountingEnv:
+    """An env that counts how often its `step` is traced (the rollout's physics calls)."""
+
+    def __init__(self, env):
+        self._env, self.traced_steps = env, 0
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def step(self, *args):
+        self.traced_steps += 1
+        return self._env.step(*args)
+
+
+def test_ppo_population_steps_both_populations_in_one_env_call():
+    """The generalist's and the specialists' lanes are played in one rollout, one env.step per
+    time step for both (`collect_together`); the result is the two separate rollouts': the
+    generalist bitwise, the vmapped specialists to float32 reassociation (~1e-7 relative
+    measured: XLA batches their policy and env arithmetic differently)."""
+    spec = scalar_linear(n_tasks=3, horizon=6)
+    env = _CountingEnv(spec.env)
+    cfg, pol = PPOConfig(updates=3, epochs=2, minibatches=2), PolicyConfig(context="descriptor", head_hidden=(8,))
+    gen, one = make_ppo(cfg, env, pol, 3, 12), make_ppo(cfg, env, pol, 3, 4, specialist=True)
+    together, apart = make_population(gen, one), make_population(gen._replace(parts=None), one)
+    fam = spec.train
+    state = together.init(jax.random.PRNGKey(0), fam)
+    run_together = jax.jit(together.update).lower(state, fam).compile()
+    assert env.traced_steps == 1  # one scan body, one env.step for both populations
+    run_apart = jax.jit(apart.update).lower(state, fam).compile()
+    assert env.traced_steps == 3
+    (a, ma), (b, mb) = run_together(state, fam), run_apart(state, fam)
+    jax.tree.map(np.testing.assert_array_equal, (a.generalist, ma["generalist"]), (b.generalist, mb["generalist"]))
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7),
+                 (a.specialists, ma["specialists"]), (b.specialists, mb["specialists"]))
 
 
 def test_bc_recovers_linear_expert_from_noiseless_data():

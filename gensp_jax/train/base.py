@@ -33,11 +33,13 @@ class Trainer(NamedTuple):
     """`init(key, family) -> TrainState`; `update(state, family) -> (state, metrics dict)`;
     `act(state, obs [obs_dim], task_id [], descriptor [C]) -> action`: the deterministic policy
     that evaluation and deployment run (the mean action of a Gaussian, the argmax of logits).
-    `act` reads only `state.params` and `state.aux`."""
+    `act` reads only `state.params` and `state.aux`. `parts`: what `make_population` may use to
+    update two populations together (PPO: `ppo.PPOParts`), or None."""
 
     init: Callable[[jax.Array, TaskFamily], TrainState]
     update: Callable[[TrainState, TaskFamily], tuple[TrainState, dict]]
     act: Callable[..., jax.Array]
+    parts: Any = None
 
 
 def policy_state(state: TrainState) -> TrainState:

@@ -9,16 +9,17 @@ clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`, `c
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
-from gensp_jax.sharding import no_sharding
+from gensp_jax.sharding import is_unsharded, no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
 from gensp_jax.tasks.embodiment import concat_groups, group_key
@@ -281,37 +282,84 @@ class Collector:
              key_steps):
         """The lanes of group `g` (of `n_groups`): -> (Transition `[T, L_g]`, returns `[L_g]`).
         Reset and env keys are the whole batch's, sliced, so one group draws what it always drew."""
-        env, L, lanes = g.env, self.episodes, slice(g.lane_start, g.lane_stop)
-        tasks = all_tasks[lanes]
-        lane = jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params)
-        tid, desc = family.task_ids[tasks], family.descriptor[tasks]
-        act_mask = lane_act_mask(family, tasks)
-        state = jax.vmap(env.reset)(shard(jax.random.split(key_reset, L)[lanes]), lane)
-        log_std = params.get("log_std")
+        lanes, state = self.begin(g, shard, family, all_tasks, key_reset)
+        env = g.env
 
         def step(carry, inputs):
             key_t, t = inputs
-            state, disc, alive = carry
-            k_act, k_env = jax.random.split(key_t)
-            raw_obs = jax.vmap(env.observe)(lane, state)
-            obs = self.normalize(aux, raw_obs)
-            out, value = self.apply(params, obs, tid, desc, t / env.horizon)
-            value = self.value(aux, value, tasks)
-            u = self.dist.sample(group_key(k_act, g.index, n_groups), out, log_std)
-            if act_mask is not None:  # padded dims: a fixed 0, out of the physics and the loss
-                u = u * act_mask
-            logp = self.dist.log_prob(out, u, log_std, act_mask)
-            state, reward, done = jax.vmap(env.step)(shard(jax.random.split(k_env, L)[lanes]), lane, state,
-                                                     self.dist.postprocess(u))
-            reward = reward * alive  # an env may keep paying after its terminal step; we do not
-            tr = Transition(obs=obs, raw_obs=raw_obs, action=u, log_prob=logp, value=value, reward=reward,
-                            done=done, valid=alive)
-            return (state, disc * env.discount, alive * (1.0 - done)), (tr, disc * reward)
+            act = self.decide(g, n_groups, shard, params, aux, lanes, carry[0], key_t, t)
+            state, reward, done = jax.vmap(env.step)(act.env_keys, lanes.lane, carry[0], self.dist.postprocess(act.u))
+            return self.advance(carry, act, state, reward, done, env.discount)
 
-        xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
-        init = (state, jnp.ones(()), jnp.ones((g.lane_stop - g.lane_start,)))
-        _, (traj, disc_rewards) = jax.lax.scan(step, init, xs)
+        _, (traj, disc_rewards) = jax.lax.scan(step, self.start_carry(state, lanes), self.step_inputs(env, key_steps))
         return traj, disc_rewards.sum(0)
+
+    # The pieces of one episode's step, so that `collect_together` can play two populations' lanes
+    # with one env.step per time step.
+
+    def begin(self, g: LaneGroup, shard, family: TaskFamily, all_tasks, key_reset):
+        """-> (Lanes of group `g`, their reset env states)."""
+        lanes = slice(g.lane_start, g.lane_stop)
+        tasks = all_tasks[lanes]
+        out = Lanes(lane=jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params), tasks=tasks,
+                    tid=family.task_ids[tasks], desc=family.descriptor[tasks], act_mask=lane_act_mask(family, tasks))
+        return out, jax.vmap(g.env.reset)(shard(jax.random.split(key_reset, self.episodes)[lanes]), out.lane)
+
+    @staticmethod
+    def step_inputs(env: Env, key_steps):
+        return jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon)
+
+    @staticmethod
+    def start_carry(state, lanes: "Lanes"):
+        return state, jnp.ones(()), jnp.ones(lanes.tasks.shape)
+
+    def decide(self, g: LaneGroup, n_groups: int, shard, params, aux, lanes: "Lanes", state, key_t, t) -> "Action":
+        """The policy's sample for the lanes' env `state` at step `t`, and the env's step keys."""
+        k_act, k_env = jax.random.split(key_t)
+        raw_obs = jax.vmap(g.env.observe)(lanes.lane, state)
+        obs = self.normalize(aux, raw_obs)
+        out, value = self.apply(params, obs, lanes.tid, lanes.desc, t / g.env.horizon)
+        value = self.value(aux, value, lanes.tasks)
+        log_std = params.get("log_std")
+        u = self.dist.sample(group_key(k_act, g.index, n_groups), out, log_std)
+        if lanes.act_mask is not None:  # padded dims: a fixed 0, out of the physics and the loss
+            u = u * lanes.act_mask
+        logp = self.dist.log_prob(out, u, log_std, lanes.act_mask)
+        env_keys = shard(jax.random.split(k_env, self.episodes)[g.lane_start:g.lane_stop])
+        return Action(u=u, raw_obs=raw_obs, obs=obs, log_prob=logp, value=value, env_keys=env_keys)
+
+    @staticmethod
+    def advance(carry, act: "Action", state, reward, done, discount: float):
+        """-> (next carry, (Transition, discounted reward)) after the env stepped to `state`."""
+        _, disc, alive = carry
+        reward = reward * alive  # an env may keep paying after its terminal step; we do not
+        tr = Transition(obs=act.obs, raw_obs=act.raw_obs, action=act.u, log_prob=act.log_prob, value=act.value,
+                        reward=reward, done=done, valid=alive)
+        return (state, disc * discount, alive * (1.0 - done)), (tr, disc * reward)
+
+
+@struct.dataclass
+class Lanes:
+    """What a batch of lanes plays for a whole episode: task params, task index, ids and
+    descriptors `[L, ...]`, action mask `[L, act_dim]` or None."""
+
+    lane: Any
+    tasks: jax.Array
+    tid: jax.Array
+    desc: jax.Array
+    act_mask: Any = None
+
+
+@struct.dataclass
+class Action:
+    """One step's policy output for `[L]` lanes, and the keys the env steps them with."""
+
+    u: jax.Array
+    raw_obs: jax.Array
+    obs: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    env_keys: jax.Array
 
 
 def lane_act_mask(family: TaskFamily, tasks):
@@ -356,9 +404,11 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
             loss = loss + bc_loss
         return loss, stats
 
-    def update(state: TrainState, family: TaskFamily):
-        key, key_collect, key_perm, key_bc = jax.random.split(state.key, 4)
-        traj, tasks, returns = collector.collect(state.params, state.aux, family, key_collect)
+    def learn(state: TrainState, family: TaskFamily, collected, keys):
+        """The update after the rollout: `collected` = collect's (traj, tasks, returns), `keys` =
+        `split_keys(state)`."""
+        key, _, key_perm, key_bc = keys
+        traj, tasks, returns = collected
         # Episodes end at the horizon (last step terminal), so nothing is bootstrapped.
         adv, target = compute_gae(traj.reward * cfg.reward_scale, traj.value, traj.done,
                                   jnp.zeros((episodes,)), env.discount, cfg.gae_lambda)
@@ -407,8 +457,92 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         new = state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1, aux=aux)
         return new, metrics
 
+    def update(state: TrainState, family: TaskFamily):
+        keys = split_keys(state)
+        return learn(state, family, collector.collect(state.params, state.aux, family, keys[1]), keys)
+
     def act(state: TrainState, obs, task_id, descriptor):
         out, _ = apply(state.params, collector.normalize(state.aux, obs), task_id, descriptor)
         return dist.mode(out, state.params.get("log_std"))
 
-    return Trainer(init=init, update=update, act=act)
+    return Trainer(init=init, update=update, act=act, parts=PPOParts(collector, learn))
+
+
+def split_keys(state: TrainState):
+    """An update's keys `[4, 2]`: the next state's, the rollout's, the minibatch order's, BC's."""
+    return jax.random.split(state.key, 4)
+
+
+class PPOParts(NamedTuple):
+    """A PPO trainer's update in two halves (`Trainer.parts`): `collector.collect`, then
+    `learn(state, family, collected, split_keys(state))`. `make_population` uses them to play
+    the generalist's and the specialists' lanes together (`collect_together`)."""
+
+    collector: Collector
+    learn: Callable
+
+    def update_with(self, specialist: "PPOParts", gen_state: TrainState, spec_state: TrainState,
+                    family: TaskFamily):
+        """Both populations' update with one rollout (`collect_together`); None where that does
+        not apply (several embodiments, a mesh of several devices, other envs), so the caller
+        updates them one after the other."""
+        gen, spec = self.collector, specialist.collector
+        if not (gen.env is spec.env and is_unsharded(gen.shard) and is_unsharded(spec.shard)
+                and len(lane_groups(gen.env, family, gen.episodes)) == 1):
+            return None
+        keys_gen, keys_spec = split_keys(gen_state), jax.vmap(split_keys)(spec_state)
+        singles = family.singletons()
+        collected_gen, collected_spec = collect_together(gen, spec, gen_state, spec_state, family,
+                                                         keys_gen[1], keys_spec[:, 1])
+        return (self.learn(gen_state, family, collected_gen, keys_gen),
+                jax.vmap(specialist.learn)(spec_state, singles, collected_spec, keys_spec))
+
+
+def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spec_state: TrainState,
+                     family: TaskFamily, key_gen, keys_spec):
+    """`gen.collect` of the generalist and `vmap(spec.collect)` of the N specialists (state
+    leaves and `keys_spec` lead with `[N]`, specialist i on `family.singletons()` i) in one
+    scan over time, with one `env.step` over all their lanes per step: on a GPU the physics step
+    is bound by kernel launches, not lanes, so this halves the rollout's time. Same keys, so the
+    same episodes as the two separate rollouts. -> (gen's (traj, tasks, returns), the
+    specialists' with leaves `[N, ...]`)."""
+    env, singles = gen.env, family.singletons()
+    (g,) = lane_groups(env, family, gen.episodes)
+    (g_spec,) = lane_groups(env, family.take(np.arange(1)), spec.episodes)
+
+    def prepare(col, group, fam, key):
+        key_tasks, key_reset, key_steps = jax.random.split(key, 3)
+        tasks = lane_tasks(key_tasks, fam, col.episodes, col.cfg.task_sampling, env)
+        lanes, state = col.begin(group, no_sharding, fam, tasks, key_reset)
+        return lanes, state, col.step_inputs(env, key_steps)[0]
+
+    lanes_g, state_g, keys_g = prepare(gen, g, family, key_gen)
+    lanes_s, state_s, keys_s = jax.vmap(lambda f, k: prepare(spec, g_spec, f, k))(singles, keys_spec)
+    n, per = keys_spec.shape[0], spec.episodes
+    flat = lambda tree: jax.tree.map(lambda x: x.reshape((n * per,) + x.shape[2:]), tree)
+    cat = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, flat(b))
+    head = lambda tree: jax.tree.map(lambda x: x[:gen.episodes], tree)
+    tail = lambda tree: jax.tree.map(lambda x: x[gen.episodes:].reshape((n, per) + x.shape[1:]), tree)
+    lane_all = cat(lanes_g.lane, lanes_s.lane)
+    decide_spec = jax.vmap(lambda p, a, lanes, st, k, t: spec.decide(g_spec, 1, no_sharding, p, a, lanes, st, k, t),
+                           in_axes=(0, 0, 0, 0, 0, None))
+
+    def step(carry, inputs):
+        carry_g, carry_s = carry
+        key_g, key_s, t = inputs
+        act_g = gen.decide(g, 1, no_sharding, gen_state.params, gen_state.aux, lanes_g, carry_g[0], key_g, t)
+        act_s = decide_spec(spec_state.params, spec_state.aux, lanes_s, carry_s[0], key_s, t)
+        state, reward, done = jax.vmap(env.step)(
+            cat(act_g.env_keys, act_s.env_keys), lane_all, cat(carry_g[0], carry_s[0]),
+            cat(gen.dist.postprocess(act_g.u), spec.dist.postprocess(act_s.u)))
+        out_g = gen.advance(carry_g, act_g, *head((state, reward, done)), env.discount)
+        out_s = jax.vmap(lambda c, a, st, r, d: spec.advance(c, a, st, r, d, env.discount))(
+            carry_s, act_s, *tail((state, reward, done)))
+        return (out_g[0], out_s[0]), (out_g[1], out_s[1])
+
+    init = (gen.start_carry(state_g, lanes_g), jax.vmap(spec.start_carry)(state_s, lanes_s))
+    xs = (keys_g, jnp.swapaxes(keys_s, 0, 1), jnp.arange(env.horizon))
+    _, ((traj_g, disc_g), (traj_s, disc_s)) = jax.lax.scan(step, init, xs)
+    traj_s, disc_s = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (traj_s, disc_s))  # [N, T, L_spec, ...]
+    end = lambda traj, axis: traj.replace(done=traj.done.at[(slice(None),) * axis + (-1,)].set(True))
+    return (end(traj_g, 0), lanes_g.tasks, disc_g.sum(0)), (end(traj_s, 1), lanes_s.tasks, disc_s.sum(1))

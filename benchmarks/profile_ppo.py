@@ -1,0 +1,186 @@
+"""Where one PPO update's time goes on this device: timed parts and a device-kernel profile.
+
+The setting of `bench_mjx.py`'s PPO table (a brax-adapter family, N tasks, `--lanes` parallel
+episodes of `--horizon` steps: half to the generalist, half split over N specialists). Each
+row is one jitted program, timed as the median of `--repeats` calls after a warm-up:
+
+  raw         the env alone over all lanes: a vmapped scan of `horizon` steps, random actions
+  collect     our rollout over all lanes: policy, critic, sampling, obs normalization, env
+  gen         one PPO update of the generalist alone (lanes / 2)
+  gen 1 step  the same with epochs = minibatches = 1: its rollout plus one gradient step
+  spec        one PPO update of the N vmapped specialists (lanes / 2N each)
+  population  one update of both, as `bench_mjx.py` times it
+
+`--profile DIR`: a jax.profiler trace of one population update, then a table of device time
+per kernel name (top 20), the device-busy fraction of the traced span and the kernel count.
+
+  python benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile $OUT/trace
+  CPU check: python benchmarks/profile_ppo.py --lanes 64 --n-tasks 2 --horizon 20 --repeats 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import glob
+import gzip
+import json
+import os
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+
+from gensp_jax import PolicyConfig, make_population, vmap_trainer
+from gensp_jax.tasks import FAMILIES
+from gensp_jax.train.ppo import Collector, PPOConfig, make_networks, make_ppo
+
+POLICY = PolicyConfig(context="descriptor", context_hidden=(32,), context_dim=16, head_hidden=(64, 64))
+
+
+def ppo_config(epochs: int, minibatches: int) -> PPOConfig:
+    """bench_mjx's PPO settings."""
+    return PPOConfig(updates=1000, epochs=epochs, minibatches=minibatches, lr=3e-4, normalize_obs=True,
+                     lr_schedule="constant")
+
+
+def timed(fn, args, repeats: int) -> tuple[float, float]:
+    """(compile s, median s per call) of `jax.jit(fn)(*args)`, always on the same arguments."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        times.append(time.perf_counter() - t0)
+    del out
+    return compile_s, statistics.median(times)
+
+
+def parts(spec, lanes: int, n: int, epochs: int, minibatches: int):
+    """name -> (fn, args, env steps per call)."""
+    env, fam, key = spec.env, spec.train, jax.random.PRNGKey(0)
+    cfg = ppo_config(epochs, minibatches)
+    per_task = lanes // (2 * n)
+    T = env.horizon
+
+    def raw(key):
+        tasks = jax.tree.map(lambda p: jnp.asarray(p)[jnp.arange(lanes) % n], fam.params)
+
+        def episode(k, task):
+            def step(s, k):
+                s, r, _ = env.step(k, task, s, jax.random.normal(k, (env.act_dim,)))
+                return s, r
+            return jnp.sum(jax.lax.scan(step, env.reset(k, task), jax.random.split(k, T))[1])
+
+        return jax.vmap(episode)(jax.random.split(key, lanes), tasks)
+
+    init_net, apply, dist = make_networks(POLICY, env, n, False, cfg)
+    gen_half = make_ppo(cfg, env, POLICY, n, n * per_task)
+    state = gen_half.init(key, fam)
+    collector = Collector(env, apply, dist, lanes, cfg)
+    one_step = make_ppo(ppo_config(1, 1), env, POLICY, n, n * per_task)
+    spec_one = make_ppo(cfg, env, POLICY, n, per_task, specialist=True)
+    specs = vmap_trainer(spec_one)
+    spec_state = specs.init(jax.random.split(key, n), fam.singletons())
+    pop = make_population(gen_half, spec_one)
+    pop_state = pop.init(key, fam)
+    return {
+        "raw": (raw, (key,), lanes * T),
+        "collect": (lambda p, a, f, k: collector.collect(p, a, f, k)[2], (state.params, state.aux, fam, key),
+                    lanes * T),
+        "gen": (gen_half.update, (state, fam), n * per_task * T),
+        "gen 1 step": (one_step.update, (one_step.init(key, fam), fam), n * per_task * T),
+        "spec": (specs.update, (spec_state, fam.singletons()), n * per_task * T),
+        "population": (pop.update, (pop_state, fam), 2 * n * per_task * T),
+    }
+
+
+def kernel_table(trace_dir: str, top: int = 20) -> dict:
+    """Device kernels of the newest perfetto trace under `trace_dir`: time per name, busy span."""
+    files = sorted(glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True),
+                   key=os.path.getmtime)
+    if not files:
+        return {"error": "no perfetto_trace.json.gz written"}
+    with gzip.open(files[-1], "rt") as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    device = {pid for pid, name in names.items() if "GPU" in name or "TPU" in name}
+    kernels = [e for e in events if e.get("ph") == "X" and e.get("pid") in device and "dur" in e]
+    if not kernels:
+        return {"error": f"no device events (processes: {sorted(set(names.values()))[:6]})"}
+    per_name = collections.Counter()
+    count = collections.Counter()
+    for e in kernels:
+        per_name[e["name"]] += e["dur"]
+        count[e["name"]] += 1
+    spans = sorted((e["ts"], e["ts"] + e["dur"]) for e in kernels)
+    busy, (lo, hi) = 0.0, spans[0]
+    for a, b in spans[1:]:
+        if a > hi:
+            busy, lo, hi = busy + hi - lo, a, b
+        else:
+            hi = max(hi, b)
+    busy += hi - lo
+    wall = spans[-1][1] - spans[0][0]
+    return {"kernels": len(kernels), "busy_us": busy, "span_us": wall,
+            "top": [(name, us, count[name]) for name, us in per_name.most_common(top)]}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="inverted_pendulum")
+    p.add_argument("--n-tasks", type=int, default=16)
+    p.add_argument("--lanes", type=int, default=4096)
+    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--minibatches", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
+    p.add_argument("--profile", default="", help="trace one population update into this directory")
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = p.parse_args()
+    print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
+    spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
+    table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches)
+    only = set(filter(None, args.only.split(","))) or set(table)
+    rows = []
+    print(f"{'part':>12} {'compile s':>9} {'ms/call':>9} {'env-steps/s':>12}", flush=True)
+    for name, (fn, fargs, steps) in table.items():
+        if name not in only:
+            continue
+        compile_s, t = timed(fn, fargs, args.repeats)
+        rows.append({"part": name, "compile_s": compile_s, "s_per_call": t, "env_steps": steps,
+                     "env_steps_per_s": steps / t})
+        print(f"{name:>12} {compile_s:>9.1f} {1e3 * t:>9.1f} {steps / t:>12.3g}", flush=True)
+    result = {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind, "args": vars(args),
+              "rows": rows}
+    if args.profile:
+        fn, fargs, _ = table["population"]
+        compiled = jax.jit(fn).lower(*fargs).compile()
+        jax.block_until_ready(compiled(*fargs))
+        with jax.profiler.trace(args.profile, create_perfetto_trace=True):
+            jax.block_until_ready(compiled(*fargs))
+        kt = kernel_table(args.profile)
+        result["profile"] = kt
+        if "error" in kt:
+            print("profile:", kt["error"])
+        else:
+            print(f"profile: {kt['kernels']} kernels, device busy {kt['busy_us'] / 1e3:.1f} of "
+                  f"{kt['span_us'] / 1e3:.1f} ms")
+            for name, us, c in kt["top"]:
+                print(f"{us / 1e3:>9.2f} ms {c:>7} x  {name[:90]}")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"profile_ppo_{jax.default_backend()}.json")
+    with open(path, "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
