@@ -4,6 +4,8 @@ One update = collect `episodes` full episodes (`lax.scan` over time, lanes drawi
 the differentiable-rollout trainer) -> `compute_gae` -> `epochs` passes of `minibatches`
 clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`, `compute_gae`,
 `normalize_advantages`, `ppo_loss`. Optional behavior-cloning term for BC+RL: see `bc.py`.
+`collect_together` plays a generalist's and its specialists' lanes in one rollout, one env step
+for both per time step (`make_population` uses it through `Trainer.parts`).
 """
 
 from __future__ import annotations
