@@ -6,9 +6,11 @@ Three tables in one call (each also in `benchmarks/results/mjx_*_<backend>.json`
 2. ppo: our PPO (generalist + N vmapped specialists in one program, N = `--n-tasks`) on the brax
    adapter's family of `--ppo-env` against `brax.training.agents.ppo.train` on the same brax env
    with the same number of parallel envs (our lanes, both populations), episode length and
-   minibatching. env-steps/s for ours: the median timed jitted chunk after an ahead-of-time
-   compile; for brax: the median rate between consecutive progress callbacks (steady state:
-   the first intervals hold the compile of its training step; each holds one of its evals).
+   minibatch size in samples (ours collects whole episodes, brax `--unroll` steps, so ours
+   takes horizon / unroll times brax's minibatches per update: 80 at the defaults).
+   env-steps/s for ours: the median timed jitted chunk after an ahead-of-time compile; for
+   brax: the median rate between consecutive progress callbacks (steady state: the first
+   intervals hold the compile of its training step; each holds one of its evals).
 3. threshold: env steps, and wall-clock seconds from the first timed chunk / brax's first
    progress call (brax's includes its training compile), until the generalist's training
    return (undiscounted: the family runs with gamma 1) / brax's eval return first reaches
@@ -82,8 +84,14 @@ def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
             "env_steps_per_s": lanes * steps / t, "physics_steps_per_s": lanes * steps * frame_skip / t}
 
 
+def ours_minibatches(args) -> int:
+    """Ours collects whole episodes: as many minibatches as give brax's minibatch size
+    (`lanes / minibatches` envs x `unroll` steps), unless `--ours-minibatches` is set."""
+    return args.ours_minibatches or args.horizon * args.minibatches // args.unroll
+
+
 def ppo_config(args, updates: int) -> PPOConfig:
-    return PPOConfig(updates=updates, epochs=args.epochs, minibatches=args.minibatches, lr=3e-4,
+    return PPOConfig(updates=updates, epochs=args.epochs, minibatches=ours_minibatches(args), lr=3e-4,
                      normalize_obs=True, lr_schedule="constant")
 
 
@@ -185,7 +193,9 @@ def main():
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--ppo-updates", type=int, default=5, help="updates per timed chunk")
     p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--minibatches", type=int, default=8)
+    p.add_argument("--minibatches", type=int, default=8, help="brax's num_minibatches")
+    p.add_argument("--ours-minibatches", type=int, default=0,
+                   help="ours; 0: horizon x minibatches / unroll, brax's minibatch size in samples")
     p.add_argument("--unroll", type=int, default=20, help="brax's unroll_length")
     p.add_argument("--threshold", type=float, default=150.0)
     p.add_argument("--time-budget", type=float, default=90.0, help="seconds of our training for the threshold")
