@@ -90,17 +90,20 @@ def ours_minibatches(args) -> int:
     return args.ours_minibatches or args.horizon * args.minibatches // args.unroll
 
 
-def ppo_config(args, updates: int) -> PPOConfig:
-    return PPOConfig(updates=updates, epochs=args.epochs, minibatches=ours_minibatches(args), lr=3e-4,
-                     normalize_obs=True, lr_schedule="constant")
+# Our PPO's network and settings here (and in profile_ppo.py).
+POLICY = PolicyConfig(context="descriptor", context_hidden=(32,), context_dim=16, head_hidden=(64, 64))
+
+
+def ppo_config(epochs: int, minibatches: int, updates: int) -> PPOConfig:
+    return PPOConfig(updates=updates, epochs=epochs, minibatches=minibatches, lr=3e-4, normalize_obs=True,
+                     lr_schedule="constant")
 
 
 def ours(args, spec) -> dict:
     """Our PPO: throughput of timed chunks, then chunks until the threshold (or the budget)."""
     env, fam, n = spec.env, spec.train, spec.train.n_tasks
     per_task = args.ppo_lanes // (2 * n)  # half the lanes to the generalist, half to the specialists
-    policy = PolicyConfig(context="descriptor", context_hidden=(32,), context_dim=16, head_hidden=(64, 64))
-    cfg = ppo_config(args, args.ppo_updates * 1000)
+    policy, cfg = POLICY, ppo_config(args.epochs, ours_minibatches(args), args.ppo_updates * 1000)
     pop = make_population(make_ppo(cfg, env, policy, n, n * per_task),
                           make_ppo(cfg, env, policy, n, per_task, specialist=True))
     state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)

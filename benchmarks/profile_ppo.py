@@ -32,17 +32,10 @@ import time
 import jax
 import jax.numpy as jnp
 
-from gensp_jax import PolicyConfig, make_population, vmap_trainer
+from bench_mjx import POLICY, ppo_config  # the same network and PPO settings as bench_mjx
+from gensp_jax import make_population, vmap_trainer
 from gensp_jax.tasks import FAMILIES
-from gensp_jax.train.ppo import Collector, PPOConfig, make_networks, make_ppo
-
-POLICY = PolicyConfig(context="descriptor", context_hidden=(32,), context_dim=16, head_hidden=(64, 64))
-
-
-def ppo_config(epochs: int, minibatches: int) -> PPOConfig:
-    """bench_mjx's PPO settings."""
-    return PPOConfig(updates=1000, epochs=epochs, minibatches=minibatches, lr=3e-4, normalize_obs=True,
-                     lr_schedule="constant")
+from gensp_jax.train.ppo import Collector, make_networks, make_ppo
 
 
 def timed(fn, args, repeats: int) -> tuple[float, float]:
@@ -63,7 +56,7 @@ def timed(fn, args, repeats: int) -> tuple[float, float]:
 def parts(spec, lanes: int, n: int, epochs: int, minibatches: int):
     """name -> (fn, args, env steps per call)."""
     env, fam, key = spec.env, spec.train, jax.random.PRNGKey(0)
-    cfg = ppo_config(epochs, minibatches)
+    cfg = ppo_config(epochs, minibatches, 1000)
     per_task = lanes // (2 * n)
     T = env.horizon
 
@@ -78,11 +71,11 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int):
 
         return jax.vmap(episode)(jax.random.split(key, lanes), tasks)
 
-    init_net, apply, dist = make_networks(POLICY, env, n, False, cfg)
+    _, apply, dist = make_networks(POLICY, env, n, False, cfg)
     gen_half = make_ppo(cfg, env, POLICY, n, n * per_task)
     state = gen_half.init(key, fam)
     collector = Collector(env, apply, dist, lanes, cfg)
-    one_step = make_ppo(ppo_config(1, 1), env, POLICY, n, n * per_task)
+    one_step = make_ppo(ppo_config(1, 1, 1000), env, POLICY, n, n * per_task)
     spec_one = make_ppo(cfg, env, POLICY, n, per_task, specialist=True)
     specs = vmap_trainer(spec_one)
     spec_state = specs.init(jax.random.split(key, n), fam.singletons())
@@ -139,7 +132,8 @@ def main():
     p.add_argument("--lanes", type=int, default=4096)
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--minibatches", type=int, default=8)
+    p.add_argument("--minibatches", type=int, default=80,
+                   help="per update (bench_mjx's default for ours; the H100 table in RESULTS used 8)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
     p.add_argument("--profile", default="", help="trace one population update into this directory")
