@@ -6,8 +6,9 @@ Three tables in one call (each also in `benchmarks/results/mjx_*_<backend>.json`
 2. ppo: our PPO (generalist + N vmapped specialists in one program, N = `--n-tasks`) on the brax
    adapter's family of `--ppo-env` against `brax.training.agents.ppo.train` on the same brax env
    with the same number of parallel envs (our lanes, both populations), episode length and
-   minibatch size in samples (ours collects whole episodes, brax `--unroll` steps, so ours
-   takes horizon / unroll times brax's minibatches per update: 80 at the defaults).
+   minibatch size in samples. By default ours also plays `--unroll` steps of each lane per
+   update, bootstrapped, like brax (`--ours-unroll`; 0: whole episodes, then ours takes
+   horizon / unroll times brax's minibatches per update: 80 at the defaults).
    env-steps/s for ours: the median timed jitted chunk after an ahead-of-time compile; for
    brax: the median rate between consecutive progress callbacks (steady state: the first
    intervals hold the compile of its training step; each holds one of its evals).
@@ -84,33 +85,41 @@ def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
             "env_steps_per_s": lanes * steps / t, "physics_steps_per_s": lanes * steps * frame_skip / t}
 
 
+def ours_unroll(args) -> int:
+    """Steps per lane per update of ours: `--ours-unroll`, default brax's `--unroll`; 0: whole
+    episodes."""
+    return args.unroll if args.ours_unroll is None else args.ours_unroll
+
+
 def ours_minibatches(args) -> int:
-    """Ours collects whole episodes: as many minibatches as give brax's minibatch size
-    (`lanes / minibatches` envs x `unroll` steps), unless `--ours-minibatches` is set."""
-    return args.ours_minibatches or args.horizon * args.minibatches // args.unroll
+    """As many minibatches as give brax's minibatch size (`lanes / minibatches` envs x `unroll`
+    steps), unless `--ours-minibatches` is set."""
+    steps = ours_unroll(args) or args.horizon
+    return args.ours_minibatches or steps * args.minibatches // args.unroll
 
 
 # Our PPO's network and settings here (and in profile_ppo.py).
 POLICY = PolicyConfig(context="descriptor", context_hidden=(32,), context_dim=16, head_hidden=(64, 64))
 
 
-def ppo_config(epochs: int, minibatches: int, updates: int) -> PPOConfig:
-    return PPOConfig(updates=updates, epochs=epochs, minibatches=minibatches, lr=3e-4, normalize_obs=True,
-                     lr_schedule="constant")
+def ppo_config(epochs: int, minibatches: int, updates: int, unroll_length: int = 0) -> PPOConfig:
+    return PPOConfig(updates=updates, unroll_length=unroll_length, epochs=epochs, minibatches=minibatches, lr=3e-4,
+                     normalize_obs=True, lr_schedule="constant")
 
 
 def ours(args, spec) -> dict:
     """Our PPO: throughput of timed chunks, then chunks until the threshold (or the budget)."""
     env, fam, n = spec.env, spec.train, spec.train.n_tasks
     per_task = args.ppo_lanes // (2 * n)  # half the lanes to the generalist, half to the specialists
-    policy, cfg = POLICY, ppo_config(args.epochs, ours_minibatches(args), args.ppo_updates * 1000)
+    cfg = ppo_config(args.epochs, ours_minibatches(args), args.ppo_updates * 1000, ours_unroll(args))
+    policy = POLICY
     pop = make_population(make_ppo(cfg, env, policy, n, n * per_task),
                           make_ppo(cfg, env, policy, n, per_task, specialist=True))
     state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)
     t0 = time.perf_counter()
     chunk = jax.jit(make_chunk(pop, args.ppo_updates), donate_argnums=0).lower(state, fam).compile()
     compile_s = time.perf_counter() - t0
-    steps_per_call = args.ppo_updates * 2 * n * per_task * env.horizon
+    steps_per_call = args.ppo_updates * 2 * n * per_task * (cfg.unroll_length or env.horizon)
     t_start, times, reached, curve = time.perf_counter(), [], None, []
     while time.perf_counter() - t_start < args.time_budget:
         t0 = time.perf_counter()
@@ -125,6 +134,7 @@ def ours(args, spec) -> dict:
     t = statistics.median(times[1:] or times)
     steps = next((s for s, _, r in curve if r >= args.threshold), None)
     return {"trainer": "ours (gen + spec)", "lanes": 2 * n * per_task, "n_tasks": n, "compile_s": compile_s,
+            "unroll_length": cfg.unroll_length, "minibatches": cfg.minibatches,
             "env_steps_per_s": steps_per_call / t, "time_to_threshold_s": reached, "steps_to_threshold": steps,
             "curve": curve}
 
@@ -198,7 +208,9 @@ def main():
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--minibatches", type=int, default=8, help="brax's num_minibatches")
     p.add_argument("--ours-minibatches", type=int, default=0,
-                   help="ours; 0: horizon x minibatches / unroll, brax's minibatch size in samples")
+                   help="ours; 0: brax's minibatch size in samples (steps per lane x minibatches / unroll)")
+    p.add_argument("--ours-unroll", type=int, default=None,
+                   help="ours' steps per lane per update (default: --unroll; 0: whole episodes)")
     p.add_argument("--unroll", type=int, default=20, help="brax's unroll_length")
     p.add_argument("--threshold", type=float, default=150.0)
     p.add_argument("--time-budget", type=float, default=90.0, help="seconds of our training for the threshold")

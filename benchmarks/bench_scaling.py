@@ -64,7 +64,7 @@ def bench(overrides: list[str], updates: int, repeats: int) -> dict:
 
     from gensp_jax import make_chunk
     from gensp_jax.experiment import cli
-    from gensp_jax.experiment.config import validate
+    from gensp_jax.experiment.config import lane_steps, validate
     from gensp_jax.experiment.run import build
 
     base = [f"run.chunk_updates={updates}", f"trainer.updates={updates * (repeats + 1)}", "run_dir=unused",
@@ -79,7 +79,7 @@ def bench(overrides: list[str], updates: int, repeats: int) -> dict:
 
     timing = time_chunk(layout.jit_chunk(make_chunk(exp.trainer, updates), abstract), state, family, repeats)
     compile_s, times, t = timing["compile_s"], timing["times_s"], timing["seconds_per_call"]
-    budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
+    budget = cfg.budget.as_dict(cfg.trainer.updates, lane_steps(cfg.trainer, exp.spec.env.horizon))
     steps = budget["env_steps_total"] // cfg.trainer.updates * updates
     return {"family": exp.spec.name, "trainer": cfg.trainer_name, "n_tasks": exp.spec.train.n_tasks,
             "horizon": exp.spec.env.horizon, "devices": layout.n_devices, "mesh_tasks": layout.tasks,

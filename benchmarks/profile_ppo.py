@@ -53,10 +53,10 @@ def timed(fn, args, repeats: int) -> tuple[float, float]:
     return compile_s, statistics.median(times)
 
 
-def parts(spec, lanes: int, n: int, epochs: int, minibatches: int):
+def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length: int = 0):
     """name -> (fn, args, env steps per call)."""
     env, fam, key = spec.env, spec.train, jax.random.PRNGKey(0)
-    cfg = ppo_config(epochs, minibatches, 1000)
+    cfg = ppo_config(epochs, minibatches, 1000, unroll_length)
     per_task = lanes // (2 * n)
     T = env.horizon
 
@@ -75,7 +75,9 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int):
     gen_half = make_ppo(cfg, env, POLICY, n, n * per_task)
     state = gen_half.init(key, fam)
     collector = Collector(env, apply, dist, lanes, cfg)
-    one_step = make_ppo(ppo_config(1, 1, 1000), env, POLICY, n, n * per_task)
+    carry = collector.fresh(fam, key) if unroll_length else None
+    L = collector.length  # steps per lane per update
+    one_step = make_ppo(ppo_config(1, 1, 1000, unroll_length), env, POLICY, n, n * per_task)
     spec_one = make_ppo(cfg, env, POLICY, n, per_task, specialist=True)
     specs = vmap_trainer(spec_one)
     spec_state = specs.init(jax.random.split(key, n), fam.singletons())
@@ -83,12 +85,12 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int):
     pop_state = pop.init(key, fam)
     return {
         "raw": (raw, (key,), lanes * T),
-        "collect": (lambda p, a, f, k: collector.collect(p, a, f, k)[2], (state.params, state.aux, fam, key),
-                    lanes * T),
-        "gen": (gen_half.update, (state, fam), n * per_task * T),
-        "gen 1 step": (one_step.update, (one_step.init(key, fam), fam), n * per_task * T),
-        "spec": (specs.update, (spec_state, fam.singletons()), n * per_task * T),
-        "population": (pop.update, (pop_state, fam), 2 * n * per_task * T),
+        "collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
+                    (state.params, state.aux, fam, key, carry), lanes * L),
+        "gen": (gen_half.update, (state, fam), n * per_task * L),
+        "gen 1 step": (one_step.update, (one_step.init(key, fam), fam), n * per_task * L),
+        "spec": (specs.update, (spec_state, fam.singletons()), n * per_task * L),
+        "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
     }
 
 
@@ -134,6 +136,8 @@ def main():
     p.add_argument("--epochs", type=int, default=4)
     p.add_argument("--minibatches", type=int, default=80,
                    help="per update (bench_mjx's default for ours; the H100 table in RESULTS used 8)")
+    p.add_argument("--unroll-length", type=int, default=0,
+                   help="steps per lane per update (0: whole episodes); raw stays whole episodes")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
     p.add_argument("--profile", default="", help="trace one population update into this directory")
@@ -141,7 +145,7 @@ def main():
     args = p.parse_args()
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
     spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
-    table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches)
+    table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches, args.unroll_length)
     only = set(filter(None, args.only.split(","))) or set(table)
     rows = []
     print(f"{'part':>12} {'compile s':>9} {'ms/call':>9} {'env-steps/s':>12}", flush=True)

@@ -144,14 +144,17 @@ class _CountingEnv:
         return self._env.step(*args)
 
 
-def test_ppo_population_steps_both_populations_in_one_env_call():
+@pytest.mark.parametrize("unroll_length", [0, 3])
+def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     """The generalist's and the specialists' lanes are played in one rollout, one env.step per
     time step for both (`collect_together`); the result is the two separate rollouts': the
     generalist bitwise, the vmapped specialists to float32 reassociation (~1e-7 relative
-    measured: XLA batches their policy and env arithmetic differently)."""
+    measured: XLA batches their policy and env arithmetic differently). With segments of
+    episodes, over an episode's two segments and the next one's first (restart included)."""
     spec = scalar_linear(n_tasks=3, horizon=6)
     env = _CountingEnv(spec.env)
-    cfg, pol = PPOConfig(updates=3, epochs=2, minibatches=2), PolicyConfig(context="descriptor", head_hidden=(8,))
+    cfg = PPOConfig(updates=3, epochs=2, minibatches=2, unroll_length=unroll_length)
+    pol = PolicyConfig(context="descriptor", head_hidden=(8,))
     gen, one = make_ppo(cfg, env, pol, 3, 12), make_ppo(cfg, env, pol, 3, 4, specialist=True)
     together, apart = make_population(gen, one), make_population(gen._replace(parts=None), one)
     fam = spec.train
@@ -160,10 +163,48 @@ def test_ppo_population_steps_both_populations_in_one_env_call():
     assert env.traced_steps == 1  # one scan body, one env.step for both populations
     run_apart = jax.jit(apart.update).lower(state, fam).compile()
     assert env.traced_steps == 3
-    (a, ma), (b, mb) = run_together(state, fam), run_apart(state, fam)
-    jax.tree.map(np.testing.assert_array_equal, (a.generalist, ma["generalist"]), (b.generalist, mb["generalist"]))
-    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7),
-                 (a.specialists, ma["specialists"]), (b.specialists, mb["specialists"]))
+    a = b = state
+    for _ in range(1 if unroll_length == 0 else 3):
+        (a, ma), (b, mb) = run_together(a, fam), run_apart(b, fam)
+        jax.tree.map(np.testing.assert_array_equal, (a.generalist, ma["generalist"]), (b.generalist, mb["generalist"]))
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7),
+                     (a.specialists, ma["specialists"]), (b.specialists, mb["specialists"]))
+
+
+def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():
+    """`unroll_length` 2 of a horizon of 6: each update plays the next 2 steps of the lanes'
+    episodes. A segment starts where the last one stopped, its GAE bootstraps from the critic's
+    value of that state (the next segment's first value, same params), the third segment ends
+    the episode (terminal, nothing bootstrapped) and restarts it, and the reported return is the
+    whole episode's discounted return (NaN before)."""
+    spec = scalar_linear(n_tasks=3, horizon=6)
+    env, fam = spec.env, spec.train
+    cfg = PPOConfig(updates=3, epochs=1, minibatches=1, unroll_length=2)
+    trainer = make_ppo(cfg, env, PolicyConfig(context="descriptor", head_hidden=(8,)), 3, 6)
+    state = trainer.init(jax.random.PRNGKey(0), fam)
+    collect = jax.jit(trainer.parts.collector.collect)
+    rolls, carry = [], state.rollout
+    assert int(carry.t) == 0 and carry.states[0].shape[0] == 6
+    for key in jax.random.split(jax.random.PRNGKey(1), 4):
+        rolls.append(collect(state.params, state.aux, fam, key, carry))
+        carry = rolls[-1].carry
+    lane = jax.tree.map(lambda p: p[rolls[0].tasks], fam.params)
+    for first, then in zip(rolls[:2], rolls[1:3]):
+        np.testing.assert_array_equal(then.traj.raw_obs[0], jax.vmap(env.observe)(lane, first.carry.states[0]))
+        np.testing.assert_allclose(first.last_value, then.traj.value[0], rtol=1e-6)
+        assert not np.any(np.asarray(first.traj.done[-1]))
+    assert [int(r.carry.t) for r in rolls] == [2, 4, 0, 2]
+    assert [int(r.carry.episodes) for r in rolls] == [0, 0, 1, 1]
+    np.testing.assert_allclose(rolls[1].times, [2 / 6, 3 / 6])
+    np.testing.assert_allclose(rolls[3].times, [0.0, 1 / 6])
+    end = rolls[2]
+    assert np.all(np.asarray(end.traj.done[-1])) and np.all(np.asarray(end.last_value) == 0.0)
+    rewards = np.concatenate([np.asarray(r.traj.reward) for r in rolls[:3]])           # [6, L]
+    discounted = (env.discount ** np.arange(6))[:, None] * rewards
+    assert np.all(np.isnan(np.asarray(rolls[0].returns)))                             # none finished yet
+    np.testing.assert_allclose(rolls[1].carry.ret, discounted[:4].sum(0), rtol=1e-5)  # so far
+    np.testing.assert_allclose(end.returns, discounted.sum(0), rtol=1e-5)              # the episode's
+    np.testing.assert_allclose(rolls[3].returns, end.returns)                          # until the next ends
 
 
 def test_bc_recovers_linear_expert_from_noiseless_data():

@@ -165,7 +165,7 @@ def test_grouped_ppo_keeps_padded_actions_out(setup):
     ppo = make_ppo(cfg, env, policy, family.n_tasks, 8)
     aux = jax.jit(ppo.init)(jax.random.PRNGKey(0), family).aux
     collect = jax.jit(Collector(env, apply, dist, 8, cfg).collect)
-    traj, tasks, returns = collect(params, aux, family, jax.random.PRNGKey(2))
+    traj, tasks, returns = collect(params, aux, family, jax.random.PRNGKey(2))[:3]
     assert traj.action.shape == (H, 8, D) and returns.shape == (8,)
     assert np.all(np.asarray(tasks)[:4] < 2) and np.all(np.asarray(tasks)[4:] >= 2)
     assert np.all(np.asarray(traj.action)[:, :4, 1] == 0.0) and np.all(np.asarray(traj.action)[:, 4:, 1] != 0.0)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -143,7 +144,8 @@ def test_eval_restores_same_numbers(finished_run):
     ["budget.mode=matched_total", "budget.episodes_per_update=10", "trainer.task_sampling=random",
      "trainer.lr_schedule=constant"],
     ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=state_dependent", "trainer.tanh=true",
-     "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead", "policy.linear_skip=true"],
+     "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead", "policy.linear_skip=true",
+     "trainer.unroll_length=3"],
     ["experiment=seed_lab_ppo", "trainer.minibatches=2"],   # trainer=ppo's own keys at their defaults (descriptor policy, linear skip)
     ["trainer=bc", "trainer.demos_per_task=[1,2,3,4,5]"],
     ["trainer=bc_rl", "trainer.minibatches=2", "trainer.demos_per_task=2", "trainer.bc_pretrain_updates=2"],
@@ -217,6 +219,9 @@ BAD = [
     (["policy.context=text"], "policy.context: unknown 'text'"),
     (["trainer.lr=fast"], "trainer.lr: must be a number"),
     (["family.mass=1"], "family.mass: unknown key"),
+    (["trainer=ppo", "trainer.unroll_length=4"], "trainer.unroll_length: 4 must be 0 (whole episodes) or divide "
+                                                  "the horizon 6"),
+    (["trainer=ppo", "trainer.unroll_length=-2"], "trainer.unroll_length: must be an integer >= 0"),
     (["family.n_tasks=3"], "run_dir:"),  # the finished run was N=5: a mismatched run is refused
 ]
 
@@ -310,6 +315,23 @@ def test_sigterm_checkpoints_and_resume_equals_uninterrupted(tmp_path, cache_dir
         assert a["populations"][pop]["per_task"] == b["populations"][pop]["per_task"]
     rows = [json.loads(line) for line in metrics.read_text().splitlines()]
     assert [r["step"] for r in rows] == list(range(10, updates + 1, 10))
+
+
+def test_ppo_segments_resume_mid_episode_equals_uninterrupted(tmp_path, cache_dir):
+    """PPO with `unroll_length`: the lanes' env states are checkpointed with the rest, so a run
+    resumed mid-episode (update 2 of 4: step 4 of 6) ends as the uninterrupted run, to the bit."""
+    over = ["experiment=seed_lab_ppo", "trainer.minibatches=2", "trainer.unroll_length=2"] + TINY
+    run_dir = tmp_path / "run"
+    straight = run_inprocess(over, str(run_dir), cache_dir)
+    assert straight["budget"]["env_steps_total"] == 4 * 2 * 5 * 4 * 2  # updates x lanes x steps
+    assert sorted(int(s) for s in os.listdir(run_dir / "checkpoints")) == [2, 4]
+    shutil.rmtree(run_dir / "checkpoints" / "4")
+    os.remove(run_dir / "report.json")
+    lines = []
+    resumed = train(*compose(over, str(run_dir), cache_dir), log=lambda *a: lines.append(" ".join(map(str, a))))
+    assert f"resuming {run_dir} from update 2" in lines
+    for pop in ("generalist", "specialists"):
+        assert resumed["populations"][pop]["per_task"] == straight["populations"][pop]["per_task"]
 
 
 def test_nonfinite_state_is_named_and_never_checkpointed(tmp_path, capsys, monkeypatch):

@@ -262,8 +262,8 @@ def test_brax_adapter_wraps_brax_env_and_trains():
     # Termination reaches the trainer: with the initial policy the pole falls before the horizon
     # in some lanes, which are then invalid and earn nothing.
     _, apply, dist = make_networks(policy, env, 2, False, cfg)
-    traj, _, _ = jax.jit(Collector(env, apply, dist, 32, cfg).collect)(
-        state.generalist.params, state.generalist.aux, fam, jax.random.PRNGKey(1))
+    traj = jax.jit(Collector(env, apply, dist, 32, cfg).collect)(
+        state.generalist.params, state.generalist.aux, fam, jax.random.PRNGKey(1)).traj
     valid, reward = np.asarray(traj.valid), np.asarray(traj.reward)
     assert valid[-1].mean() < 1.0  # some poles fell before the horizon
     assert np.all(reward[valid == 0] == 0.0)  # pins the collector's reward * alive

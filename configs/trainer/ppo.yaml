@@ -1,6 +1,7 @@
-# PPO inside jit: collect full episodes, GAE, `epochs` x `minibatches` clipped-surrogate steps.
+# PPO inside jit: collect whole episodes (or bootstrapped segments of them), GAE, `epochs` x `minibatches` clipped-surrogate steps.
 name: ppo
 updates: 300
+unroll_length: 0               # steps per lane per update: 0 whole episodes, else a divisor of the horizon (bootstrapped)
 epochs: 4
 minibatches: 4
 lr: 0.003

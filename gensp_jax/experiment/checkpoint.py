@@ -9,6 +9,7 @@ import numpy as np
 
 from gensp_jax.experiment.config import ConfigError, config_diff, training_identity
 from gensp_jax.sharding import fully_addressable
+from gensp_jax.train.base import without_rollout
 
 
 def _ocp():
@@ -71,8 +72,8 @@ class Checkpointer:
 
     def save(self, step: int, state, config: dict) -> None:
         """Save (asynchronously; sharded arrays are written shard by shard); refuses a state
-        with non-finite values."""
-        readable = fully_addressable(state)  # several hosts: the check sees every shard
+        with non-finite values (outside the carried rollout's env states)."""
+        readable = fully_addressable(without_rollout(state))  # several hosts: the check sees every shard
         if not all_finite(readable):
             last = self.latest_step()
             kept = "no checkpoint was written" if last is None else f"the last checkpoint is update {last}"

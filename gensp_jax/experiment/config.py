@@ -46,7 +46,9 @@ class Budget:
     specialist_episodes: int
     n_tasks: int
 
-    def as_dict(self, updates: int, horizon: int) -> dict:
+    def as_dict(self, updates: int, lane_steps: int) -> dict:
+        """The stated budget of `updates` updates in which each episode lane plays `lane_steps`
+        env steps (`lane_steps`)."""
         per_update = self.generalist_episodes + self.n_tasks * self.specialist_episodes
         return {
             "mode": self.mode,
@@ -54,9 +56,10 @@ class Budget:
             "specialist_episodes_per_update": self.specialist_episodes,
             "generalist_episodes_per_task_per_update": self.generalist_episodes / self.n_tasks,
             "updates": updates,
-            "env_steps_generalist": updates * self.generalist_episodes * horizon,
-            "env_steps_specialists": updates * self.n_tasks * self.specialist_episodes * horizon,
-            "env_steps_total": updates * per_update * horizon,
+            "env_steps_per_lane_per_update": lane_steps,
+            "env_steps_generalist": updates * self.generalist_episodes * lane_steps,
+            "env_steps_specialists": updates * self.n_tasks * self.specialist_episodes * lane_steps,
+            "env_steps_total": updates * per_update * lane_steps,
         }
 
 
@@ -196,9 +199,18 @@ def _trainer(values: Mapping):
             raise ConfigError(f"trainer.{key}", f"must be > 0, got {getattr(trainer, key)!r}")
     if has("window") and (not _is_int(trainer.window) or trainer.window < 0):
         raise ConfigError("trainer.window", f"must be an integer >= 0 (0: full backpropagation), got {trainer.window!r}")
+    if has("unroll_length") and (not _is_int(trainer.unroll_length) or trainer.unroll_length < 0):
+        raise ConfigError("trainer.unroll_length",
+                          f"must be an integer >= 0 (0: whole episodes), got {trainer.unroll_length!r}")
     if has("batch_size") and (not _is_int(trainer.batch_size) or trainer.batch_size < 0):
         raise ConfigError("trainer.batch_size", f"must be an integer >= 0, got {trainer.batch_size!r}")
     return name, trainer
+
+
+def lane_steps(trainer, horizon: int) -> int:
+    """Env steps each episode lane plays per update: the trainer's `unroll_length` (PPO), else the
+    whole horizon."""
+    return getattr(trainer, "unroll_length", 0) or horizon
 
 
 def _budget(values: Mapping, n_tasks: int) -> Budget:

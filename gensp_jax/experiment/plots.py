@@ -38,8 +38,9 @@ def learning_curves(path: str, report: dict, metrics: list[dict]) -> None:
             ax.plot(steps, [m[pop]["mean_return"] for m in metrics], label=pop)
         ax.axhline(report["oracle_mean"], color="k", ls="--", lw=1, label=f"oracle ({report['oracle']})")
         ax.set_ylabel("mean discounted return (training batch)")
-        lo = min(min(m[p]["mean_return"] for m in metrics) for p in ("generalist", "specialists")) if metrics else 0
-        ax.set_ylim(max(lo, report["oracle_mean"] - 3 * abs(report["oracle_mean"])), None)
+        lo = np.nanmin([m[p]["mean_return"] for m in metrics for p in ("generalist", "specialists")] or [np.nan])
+        floor = report["oracle_mean"] - 3 * abs(report["oracle_mean"])
+        ax.set_ylim(floor if np.isnan(lo) else max(lo, floor), None)
     ax.set_xlabel("update")
     ax.set_title(f"{report['family']}: learning curves")
     ax.legend()

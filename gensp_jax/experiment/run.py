@@ -19,7 +19,7 @@ import numpy as np
 
 from gensp_jax import evaluate as ev
 from gensp_jax import sharding
-from gensp_jax.experiment.config import ConfigError, ExperimentConfig, config_diff, training_identity
+from gensp_jax.experiment.config import ConfigError, ExperimentConfig, config_diff, lane_steps, training_identity
 from gensp_jax.oracles import is_linear, linear_baselines, oracle_returns
 from gensp_jax.population import PopulationState, make_chunk, make_population
 from gensp_jax.tasks import FAMILIES, FamilySpec, TaskFamily
@@ -138,7 +138,7 @@ def build_layout(cfg: ExperimentConfig, spec: FamilySpec) -> sharding.Layout:
     if cfg.trainer_name != "bc":  # BC has no episode batch: only its specialists are split
         field = "budget.episodes_per_task" if cfg.budget.mode == "matched_per_task" else "budget.episodes_per_update"
         sharding.check_divisible(layout, cfg.budget.generalist_episodes, cfg.budget.specialist_episodes, field,
-                                 spec.env.horizon, getattr(cfg.trainer, "minibatches", None))
+                                 lane_steps(cfg.trainer, spec.env.horizon), getattr(cfg.trainer, "minibatches", None))
     return layout
 
 
@@ -332,16 +332,24 @@ def count_compiles():
         jax.monitoring.unregister_event_duration_listener(listener)
 
 
+def _returns_mean(x, axis=None):
+    """Mean of training returns over a chunk, skipping NaN (PPO with `unroll_length` reports NaN
+    until a lane's first episode has finished); NaN where every entry is."""
+    x = np.asarray(x, np.float64)
+    seen = ~np.isnan(x)
+    return np.where(seen, x, 0.0).sum(axis) / np.where(seen.sum(axis) > 0, seen.sum(axis), np.nan)
+
+
 def chunk_metrics(step: int, metrics) -> dict:
     """One metrics.jsonl line from a chunk's stacked metrics (means over the chunk)."""
     m = jax.device_get(metrics)
     gen, spec = m["generalist"], m["specialists"]
     row = {
         "step": step,
-        "generalist": {"loss": float(np.mean(gen["loss"])), "mean_return": float(np.mean(gen["mean_return"])),
+        "generalist": {"loss": float(np.mean(gen["loss"])), "mean_return": float(_returns_mean(gen["mean_return"])),
                        "grad_norm": float(np.mean(gen["grad_norm"])), "nonfinite": int(np.sum(gen["nonfinite"]))},
-        "specialists": {"loss": float(np.mean(spec["loss"])), "mean_return": float(np.mean(spec["mean_return"])),
-                        "per_task_return": [float(x) for x in np.mean(spec["mean_return"], axis=0)],
+        "specialists": {"loss": float(np.mean(spec["loss"])), "mean_return": float(_returns_mean(spec["mean_return"])),
+                        "per_task_return": [float(x) for x in _returns_mean(spec["mean_return"], axis=0)],
                         "grad_norm": float(np.mean(spec["grad_norm"])),
                         "nonfinite": [int(x) for x in np.sum(spec["nonfinite"], axis=0)]},
     }
@@ -521,7 +529,7 @@ def stated_budget(exp: Experiment) -> dict:
     """The report's `budget`: the config's data budget over the run's updates (BC: the
     demonstrations, no env interaction), with the demonstrations' counts where there are any."""
     cfg = exp.cfg
-    budget = cfg.budget.as_dict(cfg.trainer.updates, exp.spec.env.horizon)
+    budget = cfg.budget.as_dict(cfg.trainer.updates, lane_steps(cfg.trainer, exp.spec.env.horizon))
     if cfg.trainer_name == "bc":
         budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
     if exp.demos_meta is not None:

@@ -19,7 +19,8 @@ class TrainState:
 
     params: the policy's (flax) params; opt_state: optax state; key: `[2]` uint32 PRNG key;
     step: `[]` int32 updates done; aux: algorithm state beside the params that acting needs
-    (PPO's observation-normalizer statistics), or None.
+    (PPO's observation-normalizer statistics), or None; rollout: the environments' state
+    carried from one update to the next (PPO with `unroll_length`: `ppo.RolloutCarry`), or None.
     """
 
     params: Any
@@ -27,6 +28,7 @@ class TrainState:
     key: jax.Array
     step: jax.Array
     aux: Any = None
+    rollout: Any = None
 
 
 class Trainer(NamedTuple):
@@ -43,8 +45,16 @@ class Trainer(NamedTuple):
 
 
 def policy_state(state: TrainState) -> TrainState:
-    """What acting needs of a state (params, aux): drop the optimizer state before gathering."""
-    return state.replace(opt_state=None)
+    """What acting needs of a state (params, aux): drop the optimizer state and the carried
+    rollout before gathering."""
+    return state.replace(opt_state=None, rollout=None)
+
+
+def without_rollout(tree):
+    """`tree` with every `TrainState`'s carried rollout dropped: env states of lanes whose
+    episode terminated may hold anything until they restart."""
+    is_state = lambda x: isinstance(x, TrainState)
+    return jax.tree.map(lambda x: x.replace(rollout=None) if is_state(x) else x, tree, is_leaf=is_state)
 
 
 def init_policy_params(net: nn.Module, key, env: Env, family: TaskFamily):

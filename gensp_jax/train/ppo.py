@@ -1,9 +1,10 @@
 """PPO inside jit, for one parameter set and a task distribution (specialists: vmap it).
 
 One update = collect `episodes` full episodes (`lax.scan` over time, lanes drawing tasks like
-the differentiable-rollout trainer) -> `compute_gae` -> `epochs` passes of `minibatches`
-clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`, `compute_gae`,
-`normalize_advantages`, `ppo_loss`. Optional behavior-cloning term for BC+RL: see `bc.py`.
+the differentiable-rollout trainer), or with `unroll_length` the next steps of episodes carried
+between updates (bootstrapped from the critic) -> `compute_gae` -> `epochs` passes of
+`minibatches` clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`,
+`compute_gae`, `normalize_advantages`, `ppo_loss`. Optional behavior-cloning term for BC+RL: see `bc.py`.
 `collect_together` plays a generalist's and its specialists' lanes in one rollout, one env step
 for both per time step (`make_population` uses it through `Trainer.parts`).
 """
@@ -33,10 +34,18 @@ ADV_NORMS = ("batch", "per_task", "none")
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
-    """Validated `trainer` group for `name: ppo`. `updates`, `epochs`, `minibatches` and the
-    episode counts are static (loop lengths, shapes); the rest are plain numbers."""
+    """Validated `trainer` group for `name: ppo`. `updates`, `unroll_length`, `epochs`,
+    `minibatches` and the episode counts are static (loop lengths, shapes); the rest are plain
+    numbers.
+
+    unroll_length: steps each lane plays per update. 0: whole episodes from reset (nothing to
+    bootstrap). Else a divisor of the horizon: the lanes' episodes carry over from update to
+    update (`TrainState.rollout`), each update plays their next `unroll_length` steps and
+    bootstraps the advantages from the critic's value of the state reached (as brax's PPO
+    does), so one episode's samples feed horizon / unroll_length updates."""
 
     updates: int = 200
+    unroll_length: int = 0
     epochs: int = 4
     minibatches: int = 4
     lr: float = 3e-3
@@ -248,9 +257,59 @@ def _obs_stats():
     return running_statistics
 
 
+@struct.dataclass
+class RolloutCarry:
+    """Where the lanes' episodes stand between updates (PPO with `unroll_length`). All lanes
+    are at step `t []` of their episodes (where the next segment starts). `states`: the env
+    states, one batch `[L_g, ...]` per embodiment group; `tasks`, `alive`, `ret` (the discounted
+    return so far), `last_return` (of each lane's last finished episode, NaN before the first)
+    `[L]`; `episodes []`: episodes each lane has finished."""
+
+    states: tuple
+    tasks: jax.Array
+    alive: jax.Array
+    ret: jax.Array
+    last_return: jax.Array
+    t: jax.Array
+    episodes: jax.Array
+
+
+class Rollout(NamedTuple):
+    """What `Collector.collect` gives the update. traj: Transition `[T, L]`; tasks: the lanes'
+    task index `[L]`; returns `[L]`: the discounted return of the episode (whole episodes), or
+    of each lane's last finished episode (segments; NaN until its first has finished);
+    last_value `[L]`: the critic's value of the state after the last step, which GAE bootstraps
+    from (0 where the episode ended); times `[T]`: the fraction of the episode elapsed at each
+    step; carry: the `RolloutCarry` for the next segment (None for whole episodes)."""
+
+    traj: Transition
+    tasks: jax.Array
+    returns: jax.Array
+    last_value: jax.Array
+    times: jax.Array
+    carry: Any = None
+
+
+class Segment(NamedTuple):
+    """Where a rollout starts: per embodiment group, its `Lanes` and env states; for all lanes,
+    their tasks and alive flags `[L]`; the first step `t0 []`; the keys of the steps and of the
+    restart after an episode's last step."""
+
+    lanes: tuple
+    states: tuple
+    tasks: jax.Array
+    alive: jax.Array
+    t0: jax.Array
+    key_steps: jax.Array
+    key_tasks: jax.Array
+    key_reset: jax.Array
+
+
 @dataclasses.dataclass(frozen=True)
 class Collector:
-    """Plays `episodes` lanes of a family with a stochastic policy (`collect`)."""
+    """Plays `episodes` lanes of a family with a stochastic policy (`collect`): whole episodes
+    from their reset (`cfg.unroll_length` 0), or the next `cfg.unroll_length` steps of episodes
+    carried from update to update (`RolloutCarry`), restarted after their last step."""
 
     env: Env
     apply: Any
@@ -258,6 +317,11 @@ class Collector:
     episodes: int
     cfg: PPOConfig
     shard: Any = no_sharding  # sharding.LaneSharding of the lane batch
+
+    @property
+    def length(self) -> int:
+        """Steps each lane plays per update."""
+        return self.cfg.unroll_length or self.env.horizon
 
     def normalize(self, aux: PPOAux, obs):
         if aux.obs is None:
@@ -268,23 +332,67 @@ class Collector:
         """The critic's output in return units (`task`: the lanes' task index)."""
         return v if aux.value is None else aux.value.denormalize(v, task)
 
-    def collect(self, params, aux, family: TaskFamily, key):
-        """-> (Transition `[T, L]`, lane task index `[L]`, discounted returns `[L]`). Each
-        embodiment group's lanes are played as their own vmapped batch (`rollout.lane_groups`)."""
-        key_tasks, key_reset, key_steps = jax.random.split(key, 3)
+    def collect(self, params, aux, family: TaskFamily, key, carry: RolloutCarry | None = None) -> Rollout:
+        """`length` steps of every lane, from reset (`carry` None) or from `carry`. Each embodiment
+        group's lanes are played as their own vmapped batch (`rollout.lane_groups`)."""
         groups = lane_groups(self.env, family, self.episodes)
-        tasks = self.shard(lane_tasks(key_tasks, family, self.episodes, self.cfg.task_sampling, self.env))
-        shard = self.shard if len(groups) == 1 else no_sharding  # a group's lanes need not divide the mesh
-        parts = [self.play(g, len(groups), shard, params, aux, family, tasks, key_reset, key_steps) for g in groups]
-        traj, returns = concat_groups([p[0] for p in parts], axis=1), concat_groups([p[1] for p in parts])
-        # The episode ends at the horizon: the last step is terminal.
-        return traj.replace(done=traj.done.at[-1].set(True)), tasks, returns
+        seg = self.open(groups, family, key, carry)
+        shard = self.group_shard(groups)
+        played = [self.play(g, len(groups), shard, params, aux, lanes, state, seg.alive[g.lane_start:g.lane_stop],
+                            seg.t0, seg.key_steps) for g, lanes, state in zip(groups, seg.lanes, seg.states)]
+        return self.close(groups, params, aux, family, seg, played, carry)
 
-    def play(self, g: LaneGroup, n_groups: int, shard, params, aux, family: TaskFamily, all_tasks, key_reset,
-             key_steps):
-        """The lanes of group `g` (of `n_groups`): -> (Transition `[T, L_g]`, returns `[L_g]`).
-        Reset and env keys are the whole batch's, sliced, so one group draws what it always drew."""
-        lanes, state = self.begin(g, shard, family, all_tasks, key_reset)
+    def group_shard(self, groups):
+        return self.shard if len(groups) == 1 else no_sharding  # a group's lanes need not divide the mesh
+
+    def open(self, groups, family: TaskFamily, key, carry: RolloutCarry | None) -> Segment:
+        """The segment's start: fresh episodes drawn from `key` (`carry` None), else `carry`'s."""
+        if (carry is None) != (self.cfg.unroll_length == 0):
+            raise ValueError(f"trainer.unroll_length: {self.cfg.unroll_length} plays segments of episodes carried "
+                             f"between updates (the TrainState's rollout); 0 plays whole episodes, without")
+        key_tasks, key_reset, key_steps = jax.random.split(key, 3)
+        if carry is None:
+            tasks = self.shard(lane_tasks(key_tasks, family, self.episodes, self.cfg.task_sampling, self.env))
+            lanes = tuple(self.lanes(g, family, tasks) for g in groups)
+            states = self.reset(groups, lanes, key_reset)
+            alive, t0 = jnp.ones(tasks.shape), jnp.zeros((), jnp.int32)
+        else:
+            tasks, states, alive, t0 = carry.tasks, carry.states, carry.alive, carry.t
+            lanes = tuple(self.lanes(g, family, tasks) for g in groups)
+        return Segment(lanes, states, tasks, alive, t0, key_steps, key_tasks, key_reset)
+
+    def fresh(self, family: TaskFamily, key) -> RolloutCarry:
+        """A carry of new episodes at their step 0 (`init` of PPO with `unroll_length`)."""
+        groups = lane_groups(self.env, family, self.episodes)
+        unseen = jnp.full((self.episodes,), jnp.nan)
+        return self.restart(groups, family, *jax.random.split(key), unseen, jnp.zeros((), jnp.int32))
+
+    def restart(self, groups, family: TaskFamily, key_tasks, key_reset, last_return, episodes) -> RolloutCarry:
+        """New episodes (tasks drawn, envs reset) after lanes finished `episodes` episodes, the
+        last with returns `last_return [L]`."""
+        tasks = self.shard(lane_tasks(key_tasks, family, self.episodes, self.cfg.task_sampling, self.env))
+        lanes = tuple(self.lanes(g, family, tasks) for g in groups)
+        return RolloutCarry(states=self.reset(groups, lanes, key_reset), tasks=tasks, alive=jnp.ones(tasks.shape),
+                            ret=jnp.zeros(tasks.shape), last_return=last_return, t=jnp.zeros((), jnp.int32),
+                            episodes=episodes)
+
+    def lanes(self, g: LaneGroup, family: TaskFamily, all_tasks) -> "Lanes":
+        """What the lanes of group `g` play, given every lane's task `all_tasks [L]`."""
+        tasks = all_tasks[g.lane_start:g.lane_stop]
+        return Lanes(lane=jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params), tasks=tasks,
+                     tid=family.task_ids[tasks], desc=family.descriptor[tasks], act_mask=lane_act_mask(family, tasks))
+
+    def reset(self, groups, lanes, key_reset) -> tuple:
+        """Each group's reset env states. Reset keys are the whole batch's, sliced, so one group
+        draws what it always drew."""
+        keys = jax.random.split(key_reset, self.episodes)
+        shard = self.group_shard(groups)
+        return tuple(jax.vmap(g.env.reset)(shard(keys[g.lane_start:g.lane_stop]), l.lane)
+                     for g, l in zip(groups, lanes))
+
+    def play(self, g: LaneGroup, n_groups: int, shard, params, aux, lanes: "Lanes", state, alive, t0, key_steps):
+        """`length` steps of group `g`'s lanes (of `n_groups`) from env `state` at step `t0`:
+        -> (Transition `[T, L_g]`, discounted rewards `[T, L_g]`, end state, end alive `[L_g]`)."""
         env = g.env
 
         def step(carry, inputs):
@@ -293,27 +401,49 @@ class Collector:
             state, reward, done = jax.vmap(env.step)(act.env_keys, lanes.lane, carry[0], self.dist.postprocess(act.u))
             return self.advance(carry, act, state, reward, done, env.discount)
 
-        _, (traj, disc_rewards) = jax.lax.scan(step, self.start_carry(state, lanes), self.step_inputs(env, key_steps))
-        return traj, disc_rewards.sum(0)
+        (state, _, alive), (traj, disc) = jax.lax.scan(step, self.start_carry(state, alive, t0),
+                                                        self.step_inputs(key_steps, t0))
+        return traj, disc, state, alive
 
-    # The pieces of one episode's step, so that `collect_together` can play two populations' lanes
-    # with one env.step per time step.
+    def close(self, groups, params, aux, family: TaskFamily, seg: Segment, played, carry) -> Rollout:
+        """The `Rollout` of the groups' `played` (`play`'s outputs) from `seg`. Segments
+        bootstrap from the critic's value of their end state; episodes that reached the horizon
+        restart (new tasks, reset envs) for the next segment."""
+        traj = concat_groups([p[0] for p in played], axis=1)
+        returns = concat_groups([p[1] for p in played], axis=1).sum(0)
+        horizon = self.env.horizon
+        times = (seg.t0 + jnp.arange(self.length)) / horizon
+        if carry is None:  # The episode ends at the horizon: the last step is terminal.
+            return Rollout(traj.replace(done=traj.done.at[-1].set(True)), seg.tasks, returns,
+                           jnp.zeros(seg.tasks.shape), times)
+        t_end = seg.t0 + self.length
+        ended = t_end >= horizon
+        alive = concat_groups([p[3] for p in played])
+        value = concat_groups([self.state_value(g, params, aux, lanes, p[2], t_end)
+                               for g, lanes, p in zip(groups, seg.lanes, played)])
+        last_value = jnp.where(ended | (alive == 0), 0.0, value)
+        done = traj.done[-1]
+        traj = traj.replace(done=traj.done.at[-1].set(jnp.where(ended, jnp.ones_like(done), done)))
+        new = carry.replace(states=tuple(p[2] for p in played), alive=alive, ret=carry.ret + returns, t=t_end)
+        new = jax.lax.cond(ended, lambda c: self.restart(groups, family, seg.key_tasks, seg.key_reset, c.ret,
+                                                         c.episodes + 1), lambda c: c, new)
+        return Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
 
-    def begin(self, g: LaneGroup, shard, family: TaskFamily, all_tasks, key_reset):
-        """-> (Lanes of group `g`, their reset env states)."""
-        lanes = slice(g.lane_start, g.lane_stop)
-        tasks = all_tasks[lanes]
-        out = Lanes(lane=jax.tree.map(lambda p: jnp.asarray(p)[tasks], family.params), tasks=tasks,
-                    tid=family.task_ids[tasks], desc=family.descriptor[tasks], act_mask=lane_act_mask(family, tasks))
-        return out, jax.vmap(g.env.reset)(shard(jax.random.split(key_reset, self.episodes)[lanes]), out.lane)
+    def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
+        """The critic's value `[L_g]` (return units) of group `g`'s env `state` at step `t`."""
+        obs = self.normalize(aux, jax.vmap(g.env.observe)(lanes.lane, state))
+        _, value = self.apply(params, obs, lanes.tid, lanes.desc, t / g.env.horizon)
+        return self.value(aux, value, lanes.tasks)
 
-    @staticmethod
-    def step_inputs(env: Env, key_steps):
-        return jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon)
+    # The pieces of one step, so that `collect_together` can play two populations' lanes with one
+    # env.step per time step.
 
-    @staticmethod
-    def start_carry(state, lanes: "Lanes"):
-        return state, jnp.ones(()), jnp.ones(lanes.tasks.shape)
+    def step_inputs(self, key_steps, t0):
+        """The scan's inputs: a key and the episode's step `t` for each of the `length` steps."""
+        return jax.random.split(key_steps, self.length), t0 + jnp.arange(self.length)
+
+    def start_carry(self, state, alive, t0):
+        return state, jnp.asarray(self.env.discount, jnp.float32) ** t0, alive
 
     def decide(self, g: LaneGroup, n_groups: int, shard, params, aux, lanes: "Lanes", state, key_t, t) -> "Action":
         """The policy's sample for the lanes' env `state` at step `t`, and the env's step keys."""
@@ -342,8 +472,8 @@ class Collector:
 
 @struct.dataclass
 class Lanes:
-    """What a batch of lanes plays for a whole episode: task params, task index, ids and
-    descriptors `[L, ...]`, action mask `[L, act_dim]` or None."""
+    """What a batch of lanes plays: task params, task index, ids and descriptors `[L, ...]`,
+    action mask `[L, act_dim]` or None."""
 
     lane: Any
     tasks: jax.Array
@@ -373,8 +503,10 @@ def lane_act_mask(family: TaskFamily, tasks):
 def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
              specialist: bool = False, bc=None, shard_lanes=no_sharding) -> Trainer:
     """PPO `Trainer` over `episodes` lanes per update. `bc(apply, dist) -> bc.BCTerm` adds the
-    behavior-cloning loss for BC+RL. Metrics per update: loss, mean_return, value_loss,
-    entropy, approx_kl, clip_frac, grad_norm, nonfinite (skipped optimizer steps).
+    behavior-cloning loss for BC+RL. Each of the `episodes` lanes plays `cfg.unroll_length`
+    steps per update (0: a whole episode). Metrics per update: loss, mean_return (the mean of
+    `Rollout.returns`), value_loss, entropy, approx_kl, clip_frac, grad_norm, nonfinite (skipped
+    optimizer steps).
     shard_lanes: `sharding.LaneSharding` placing the lanes and each minibatch's samples on a
     device mesh (default: none)."""
     init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
@@ -382,10 +514,15 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
     steps_per_update = cfg.epochs * cfg.minibatches
     optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction,
                                cfg.updates * steps_per_update, cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
+    if cfg.unroll_length < 0 or (cfg.unroll_length and env.horizon % cfg.unroll_length):
+        raise ValueError(f"trainer.unroll_length: {cfg.unroll_length} must be 0 (whole episodes) or divide "
+                         f"the horizon {env.horizon}")
     collector = Collector(env, apply, dist, episodes, cfg, shard_lanes)
-    n_samples = env.horizon * episodes
+    length = collector.length
+    n_samples = length * episodes
     if n_samples % cfg.minibatches:
-        raise ValueError(f"trainer.minibatches: {cfg.minibatches} must divide horizon x episodes = {n_samples}")
+        raise ValueError(f"trainer.minibatches: {cfg.minibatches} must divide steps x episodes per update = "
+                         f"{length} x {episodes} = {n_samples}")
 
     def init(key, family: TaskFamily) -> TrainState:
         key_params, key_train = jax.random.split(key)
@@ -394,8 +531,9 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         stats = lambda shape: _obs_stats().init_state(jax.ShapeDtypeStruct(shape, jnp.float32))
         aux = PPOAux(obs=stats((env.obs_dim,)) if cfg.normalize_obs else None,
                      value=MovingStats.create(family.n_tasks) if cfg.normalize_value else None)
+        rollout = collector.fresh(family, jax.random.fold_in(key, 1)) if cfg.unroll_length else None
         return TrainState(params=params, opt_state=optimizer.init(params), key=key_train,
-                          step=jnp.zeros((), jnp.int32), aux=aux)
+                          step=jnp.zeros((), jnp.int32), aux=aux, rollout=rollout)
 
     def minibatch_loss(params, batch, family, alpha, key):
         rl, stats = ppo_loss(dist, apply, params, batch, cfg)
@@ -406,18 +544,16 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
             loss = loss + bc_loss
         return loss, stats
 
-    def learn(state: TrainState, family: TaskFamily, collected, keys):
-        """The update after the rollout: `collected` = collect's (traj, tasks, returns), `keys` =
+    def learn(state: TrainState, family: TaskFamily, collected: Rollout, keys):
+        """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
         `split_keys(state)`."""
         key, _, key_perm, key_bc = keys
-        traj, tasks, returns = collected
-        # Episodes end at the horizon (last step terminal), so nothing is bootstrapped.
-        adv, target = compute_gae(traj.reward * cfg.reward_scale, traj.value, traj.done,
-                                  jnp.zeros((episodes,)), env.discount, cfg.gae_lambda)
+        traj, tasks = collected.traj, collected.tasks
+        adv, target = compute_gae(traj.reward * cfg.reward_scale, traj.value, traj.done, collected.last_value,
+                                  env.discount, cfg.gae_lambda)
         adv = normalize_advantages(adv, tasks, family.n_tasks, cfg.advantage_norm, traj.valid)
-        n = env.horizon * episodes
-        flat = lambda x: x.reshape((n,) + x.shape[2:])
-        per_lane = lambda x: flat(jnp.broadcast_to(x[None], (env.horizon,) + x.shape))
+        flat = lambda x: x.reshape((n_samples,) + x.shape[2:])
+        per_lane = lambda x: flat(jnp.broadcast_to(x[None], (length,) + x.shape))
         aux = state.aux
         if aux.value is not None:  # targets in the critic's units, statistics including this batch
             aux = aux.replace(value=aux.value.update(flat(target), per_lane(tasks), cfg.value_stats_decay,
@@ -426,7 +562,7 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         data = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
                 "advantage": flat(adv), "target": critic_target,
                 "task_id": per_lane(family.task_ids[tasks]), "descriptor": per_lane(family.descriptor[tasks]),
-                "time": flat(jnp.broadcast_to((jnp.arange(env.horizon) / env.horizon)[:, None], (env.horizon, episodes))),
+                "time": flat(jnp.broadcast_to(collected.times[:, None], (length, episodes))),
                 "valid": flat(traj.valid)}
         act_mask = lane_act_mask(family, tasks)
         if act_mask is not None:
@@ -446,7 +582,7 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
 
         def epoch(carry, key_epoch):
             key_order, key_mb = jax.random.split(key_epoch)
-            order = jax.random.permutation(key_order, n).reshape(cfg.minibatches, -1)
+            order = jax.random.permutation(key_order, n_samples).reshape(cfg.minibatches, -1)
             batches = shard_lanes(jax.tree.map(lambda x: x[order], data), axis=1)
             return jax.lax.scan(minibatch, carry, (batches, jax.random.split(key_mb, cfg.minibatches)))
 
@@ -455,13 +591,14 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         if aux.obs is not None:  # after the update, so the batch's log-probs stayed consistent
             aux = aux.replace(obs=_obs_stats().update(aux.obs, traj.raw_obs, std_min_value=1e-3))
         metrics = {k: v.mean() for k, v in stats.items() if k != "nonfinite"}
-        metrics.update(mean_return=returns.mean(), nonfinite=stats["nonfinite"].sum())
-        new = state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1, aux=aux)
+        metrics.update(mean_return=collected.returns.mean(), nonfinite=stats["nonfinite"].sum())
+        new = state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1, aux=aux,
+                            rollout=collected.carry)
         return new, metrics
 
     def update(state: TrainState, family: TaskFamily):
         keys = split_keys(state)
-        return learn(state, family, collector.collect(state.params, state.aux, family, keys[1]), keys)
+        return learn(state, family, collector.collect(state.params, state.aux, family, keys[1], state.rollout), keys)
 
     def act(state: TrainState, obs, task_id, descriptor):
         out, _ = apply(state.params, collector.normalize(state.aux, obs), task_id, descriptor)
@@ -489,8 +626,8 @@ class PPOParts(NamedTuple):
         not apply (several embodiments, a mesh of several devices, other envs), so the caller
         updates them one after the other."""
         gen, spec = self.collector, specialist.collector
-        if not (gen.env is spec.env and is_unsharded(gen.shard) and is_unsharded(spec.shard)
-                and len(lane_groups(gen.env, family, gen.episodes)) == 1):
+        if not (gen.env is spec.env and gen.length == spec.length and is_unsharded(gen.shard)
+                and is_unsharded(spec.shard) and len(lane_groups(gen.env, family, gen.episodes)) == 1):
             return None
         keys_gen, keys_spec = split_keys(gen_state), jax.vmap(split_keys)(spec_state)
         singles = family.singletons()
@@ -506,34 +643,28 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
     leaves and `keys_spec` lead with `[N]`, specialist i on `family.singletons()` i) in one
     scan over time, with one `env.step` over all their lanes per step: on a GPU the physics step
     is bound by kernel launches, not lanes, so this halves the rollout's time. Same keys, so the
-    same episodes as the two separate rollouts. -> (gen's (traj, tasks, returns), the
-    specialists' with leaves `[N, ...]`)."""
+    same episodes as the two separate rollouts. -> (gen's Rollout, the specialists' with leaves
+    `[N, ...]`)."""
     env, singles = gen.env, family.singletons()
-    (g,) = lane_groups(env, family, gen.episodes)
-    (g_spec,) = lane_groups(env, family.take(np.arange(1)), spec.episodes)
-
-    def prepare(col, group, fam, key):
-        key_tasks, key_reset, key_steps = jax.random.split(key, 3)
-        tasks = lane_tasks(key_tasks, fam, col.episodes, col.cfg.task_sampling, env)
-        lanes, state = col.begin(group, no_sharding, fam, tasks, key_reset)
-        return lanes, state, col.step_inputs(env, key_steps)[0]
-
-    lanes_g, state_g, keys_g = prepare(gen, g, family, key_gen)
-    lanes_s, state_s, keys_s = jax.vmap(lambda f, k: prepare(spec, g_spec, f, k))(singles, keys_spec)
+    groups_g = lane_groups(env, family, gen.episodes)
+    groups_s = lane_groups(env, family.take(np.arange(1)), spec.episodes)
+    (g,), (g_spec,) = groups_g, groups_s
+    seg_g = gen.open(groups_g, family, key_gen, gen_state.rollout)
+    seg_s = jax.vmap(lambda f, k, c: spec.open(groups_s, f, k, c))(singles, keys_spec, spec_state.rollout)
+    (lanes_g,), (lanes_s,) = seg_g.lanes, seg_s.lanes
     n, per = keys_spec.shape[0], spec.episodes
     flat = lambda tree: jax.tree.map(lambda x: x.reshape((n * per,) + x.shape[2:]), tree)
     cat = lambda a, b: jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, flat(b))
     head = lambda tree: jax.tree.map(lambda x: x[:gen.episodes], tree)
     tail = lambda tree: jax.tree.map(lambda x: x[gen.episodes:].reshape((n, per) + x.shape[1:]), tree)
     lane_all = cat(lanes_g.lane, lanes_s.lane)
-    decide_spec = jax.vmap(lambda p, a, lanes, st, k, t: spec.decide(g_spec, 1, no_sharding, p, a, lanes, st, k, t),
-                           in_axes=(0, 0, 0, 0, 0, None))
+    decide_spec = jax.vmap(lambda p, a, lanes, st, k, t: spec.decide(g_spec, 1, no_sharding, p, a, lanes, st, k, t))
 
     def step(carry, inputs):
         carry_g, carry_s = carry
-        key_g, key_s, t = inputs
-        act_g = gen.decide(g, 1, no_sharding, gen_state.params, gen_state.aux, lanes_g, carry_g[0], key_g, t)
-        act_s = decide_spec(spec_state.params, spec_state.aux, lanes_s, carry_s[0], key_s, t)
+        key_g, key_s, t_g, t_s = inputs
+        act_g = gen.decide(g, 1, no_sharding, gen_state.params, gen_state.aux, lanes_g, carry_g[0], key_g, t_g)
+        act_s = decide_spec(spec_state.params, spec_state.aux, lanes_s, carry_s[0], key_s, t_s)
         state, reward, done = jax.vmap(env.step)(
             cat(act_g.env_keys, act_s.env_keys), lane_all, cat(carry_g[0], carry_s[0]),
             cat(gen.dist.postprocess(act_g.u), spec.dist.postprocess(act_s.u)))
@@ -542,9 +673,16 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
             carry_s, act_s, *tail((state, reward, done)))
         return (out_g[0], out_s[0]), (out_g[1], out_s[1])
 
-    init = (gen.start_carry(state_g, lanes_g), jax.vmap(spec.start_carry)(state_s, lanes_s))
-    xs = (keys_g, jnp.swapaxes(keys_s, 0, 1), jnp.arange(env.horizon))
-    _, ((traj_g, disc_g), (traj_s, disc_s)) = jax.lax.scan(step, init, xs)
+    init = (gen.start_carry(seg_g.states[0], seg_g.alive, seg_g.t0),
+            jax.vmap(spec.start_carry)(seg_s.states[0], seg_s.alive, seg_s.t0))
+    keys_g, ts_g = gen.step_inputs(seg_g.key_steps, seg_g.t0)
+    keys_s, ts_s = jax.vmap(spec.step_inputs)(seg_s.key_steps, seg_s.t0)  # [N, T]
+    xs = (keys_g, jnp.swapaxes(keys_s, 0, 1), ts_g, jnp.swapaxes(ts_s, 0, 1))
+    (end_g, end_s), ((traj_g, disc_g), (traj_s, disc_s)) = jax.lax.scan(step, init, xs)
     traj_s, disc_s = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (traj_s, disc_s))  # [N, T, L_spec, ...]
-    end = lambda traj, axis: traj.replace(done=traj.done.at[(slice(None),) * axis + (-1,)].set(True))
-    return (end(traj_g, 0), lanes_g.tasks, disc_g.sum(0)), (end(traj_s, 1), lanes_s.tasks, disc_s.sum(1))
+    out_g = gen.close(groups_g, gen_state.params, gen_state.aux, family, seg_g,
+                      [(traj_g, disc_g, end_g[0], end_g[2])], gen_state.rollout)
+    close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c)
+    out_s = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
+                                 end_s[2], spec_state.rollout)
+    return out_g, out_s
