@@ -2,7 +2,8 @@
 # One device-tool call's worth of GPU measurements (see benchmarks/RESULTS.md), each part under
 # its own time limit so a slow part cannot cost the rest. Usage on the GPU machine, after the
 # wheels are installed (../shared/gpu/README.md): bash benchmarks/gpu_batch.sh PART... with
-# PART in diffrollout, diffrollout_graphs, ppo, mjx_raw, mjx_ppo, profile, sweep; output under $OUT.
+# PART in diffrollout, diffrollout_graphs, ppo, mjx_raw, mjx_ppo (ours with brax's unroll, and brax),
+# mjx_ppo_whole (ours on whole episodes), profile, sweep; output under $OUT.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -21,6 +22,9 @@ for part in "$@"; do
     mjx_ppo) timeout 420 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --out "$OUT" ;;
+    mjx_ppo_whole) timeout 200 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
+        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
+        --time-budget 90 --ours-unroll 0 --skip raw,brax --out "$OUT/whole_episodes" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
         --out "$OUT" ;;
     sweep) timeout 300 python3 benchmarks/bench_sweep.py --n-tasks 1,4,16,64 --out "$OUT" ;;
