@@ -184,7 +184,7 @@ def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():
     state = trainer.init(jax.random.PRNGKey(0), fam)
     collect = jax.jit(trainer.parts.collector.collect)
     rolls, carry = [], state.rollout
-    assert int(carry.t) == 0 and carry.states[0].shape[0] == 6
+    assert np.all(np.asarray(carry.t) == 0) and carry.states[0].shape[0] == 6
     for key in jax.random.split(jax.random.PRNGKey(1), 4):
         rolls.append(collect(state.params, state.aux, fam, key, carry))
         carry = rolls[-1].carry
@@ -193,10 +193,10 @@ def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():
         np.testing.assert_array_equal(then.traj.raw_obs[0], jax.vmap(env.observe)(lane, first.carry.states[0]))
         np.testing.assert_allclose(first.last_value, then.traj.value[0], rtol=1e-6)
         assert not np.any(np.asarray(first.traj.done[-1]))
-    assert [int(r.carry.t) for r in rolls] == [2, 4, 0, 2]
-    assert [int(r.carry.episodes) for r in rolls] == [0, 0, 1, 1]
-    np.testing.assert_allclose(rolls[1].times, [2 / 6, 3 / 6])
-    np.testing.assert_allclose(rolls[3].times, [0.0, 1 / 6])
+    assert [np.unique(r.carry.t).tolist() for r in rolls] == [[2], [4], [0], [2]]
+    assert [np.unique(r.carry.episodes).tolist() for r in rolls] == [[0], [0], [1], [1]]
+    np.testing.assert_allclose(rolls[1].times, np.broadcast_to([[2 / 6], [3 / 6]], (2, 6)))
+    np.testing.assert_allclose(rolls[3].times, np.broadcast_to([[0.0], [1 / 6]], (2, 6)))
     end = rolls[2]
     assert np.all(np.asarray(end.traj.done[-1])) and np.all(np.asarray(end.last_value) == 0.0)
     rewards = np.concatenate([np.asarray(r.traj.reward) for r in rolls[:3]])           # [6, L]
@@ -205,6 +205,57 @@ def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():
     np.testing.assert_allclose(rolls[1].carry.ret, discounted[:4].sum(0), rtol=1e-5)  # so far
     np.testing.assert_allclose(end.returns, discounted.sum(0), rtol=1e-5)              # the episode's
     np.testing.assert_allclose(rolls[3].returns, end.returns)                          # until the next ends
+
+
+class _FallingEnv:
+    """The scalar joint, except that tasks with a > 1 terminate at their third step (the state
+    counts steps): episodes that end before the horizon."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, key, task):
+        return self._env.reset(key, task), jnp.zeros((), jnp.int32)
+
+    def step(self, key, task, state, action):
+        x, k = state
+        x, reward, done = self._env.step(key, task, x, action)
+        return (x, k + 1), reward, done | ((k + 1 >= 3) & (task.A[0, 0] > 1.0))
+
+    def observe(self, task, state):
+        return self._env.observe(task, state[0])
+
+
+def test_ppo_segments_restart_terminated_lanes_at_the_next_segment():
+    """A lane whose episode terminated restarts at the end of that segment, not at the horizon:
+    its step count restarts at 0 while the other lanes go on, and its return is the terminated
+    episode's."""
+    spec = scalar_linear(n_tasks=3, horizon=6)   # a = 0.8, 0.95, 1.1: task 2 falls at step 3
+    env, fam = _FallingEnv(spec.env), spec.train
+    cfg = PPOConfig(updates=3, epochs=1, minibatches=1, unroll_length=2)
+    trainer = make_ppo(cfg, env, PolicyConfig(context="descriptor", head_hidden=(8,)), 3, 6)
+    state = trainer.init(jax.random.PRNGKey(0), fam)
+    collect = jax.jit(trainer.parts.collector.collect)
+    rolls, carry = [], state.rollout
+    for key in jax.random.split(jax.random.PRNGKey(1), 3):
+        rolls.append(collect(state.params, state.aux, fam, key, carry))
+        carry = rolls[-1].carry
+    falls = np.asarray(rolls[0].tasks) == 2
+    assert falls.sum() == 2 and np.all(np.asarray(rolls[1].traj.valid)[1, falls] == 0)  # fell at step 2
+    after = rolls[1].carry
+    np.testing.assert_array_equal(after.t, np.where(falls, 0, 4))
+    np.testing.assert_array_equal(after.episodes, falls.astype(int))
+    np.testing.assert_array_equal(after.alive, np.ones(6))
+    assert np.all(np.asarray(rolls[1].last_value)[falls] == 0.0)
+    rewards = np.concatenate([np.asarray(r.traj.reward) for r in rolls[:2]])           # [4, L]
+    discounted = ((env.discount ** np.arange(4))[:, None] * rewards)[:, falls].sum(0)
+    np.testing.assert_allclose(np.asarray(after.last_return)[falls], discounted, rtol=1e-5)
+    assert np.all(np.isnan(np.asarray(after.last_return)[~falls]))
+    np.testing.assert_allclose(rolls[2].times[:, falls], [[0.0, 0.0], [1 / 6, 1 / 6]])
+    np.testing.assert_allclose(rolls[2].times[:, ~falls], np.broadcast_to([[4 / 6], [5 / 6]], (2, 4)))
 
 
 def test_bc_recovers_linear_expert_from_noiseless_data():

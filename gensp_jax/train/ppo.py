@@ -259,11 +259,11 @@ def _obs_stats():
 
 @struct.dataclass
 class RolloutCarry:
-    """Where the lanes' episodes stand between updates (PPO with `unroll_length`). All lanes
-    are at step `t []` of their episodes (where the next segment starts). `states`: the env
-    states, one batch `[L_g, ...]` per embodiment group; `tasks`, `alive`, `ret` (the discounted
-    return so far), `last_return` (of each lane's last finished episode, NaN before the first)
-    `[L]`; `episodes []`: episodes each lane has finished."""
+    """Where the lanes' episodes stand between updates (PPO with `unroll_length`). `states`: the
+    env states, one batch `[L_g, ...]` per embodiment group; per lane `[L]`: `tasks`, `alive`,
+    `t` (the step of its episode the next segment starts at), `ret` (the discounted return so
+    far), `last_return` (of its last finished episode, NaN before the first), `episodes` (how
+    many it has finished)."""
 
     states: tuple
     tasks: jax.Array
@@ -279,8 +279,9 @@ class Rollout(NamedTuple):
     task index `[L]`; returns `[L]`: the discounted return of the episode (whole episodes), or
     of each lane's last finished episode (segments; NaN until its first has finished);
     last_value `[L]`: the critic's value of the state after the last step, which GAE bootstraps
-    from (0 where the episode ended); times `[T]`: the fraction of the episode elapsed at each
-    step; carry: the `RolloutCarry` for the next segment (None for whole episodes)."""
+    from (0 where the episode ended); times `[T]` (whole episodes) or `[T, L]`: the fraction of
+    the episode elapsed at each step; carry: the `RolloutCarry` for the next segment (None for
+    whole episodes)."""
 
     traj: Transition
     tasks: jax.Array
@@ -292,8 +293,8 @@ class Rollout(NamedTuple):
 
 class Segment(NamedTuple):
     """Where a rollout starts: per embodiment group, its `Lanes` and env states; for all lanes,
-    their tasks and alive flags `[L]`; the first step `t0 []`; the keys of the steps and of the
-    restart after an episode's last step."""
+    their tasks and alive flags `[L]`; the first step `t0` (`[]` for whole episodes, else per
+    lane `[L]`); the keys of the steps and of the restart after an episode's last step."""
 
     lanes: tuple
     states: tuple
@@ -338,8 +339,8 @@ class Collector:
         groups = lane_groups(self.env, family, self.episodes)
         seg = self.open(groups, family, key, carry)
         shard = self.group_shard(groups)
-        played = [self.play(g, len(groups), shard, params, aux, lanes, state, seg.alive[g.lane_start:g.lane_stop],
-                            seg.t0, seg.key_steps) for g, lanes, state in zip(groups, seg.lanes, seg.states)]
+        played = [self.play(g, len(groups), shard, params, aux, lanes, state, of_group(seg.alive, g),
+                            of_group(seg.t0, g), seg.key_steps) for g, lanes, state in zip(groups, seg.lanes, seg.states)]
         return self.close(groups, params, aux, family, seg, played, carry)
 
     def group_shard(self, groups):
@@ -365,16 +366,26 @@ class Collector:
         """A carry of new episodes at their step 0 (`init` of PPO with `unroll_length`)."""
         groups = lane_groups(self.env, family, self.episodes)
         unseen = jnp.full((self.episodes,), jnp.nan)
-        return self.restart(groups, family, *jax.random.split(key), unseen, jnp.zeros((), jnp.int32))
+        return self.restart(groups, family, *jax.random.split(key), unseen, jnp.zeros((self.episodes,), jnp.int32))
 
     def restart(self, groups, family: TaskFamily, key_tasks, key_reset, last_return, episodes) -> RolloutCarry:
-        """New episodes (tasks drawn, envs reset) after lanes finished `episodes` episodes, the
-        last with returns `last_return [L]`."""
+        """New episodes for every lane (tasks drawn, envs reset) after `episodes [L]` finished
+        ones, the last with returns `last_return [L]`."""
         tasks = self.shard(lane_tasks(key_tasks, family, self.episodes, self.cfg.task_sampling, self.env))
         lanes = tuple(self.lanes(g, family, tasks) for g in groups)
         return RolloutCarry(states=self.reset(groups, lanes, key_reset), tasks=tasks, alive=jnp.ones(tasks.shape),
-                            ret=jnp.zeros(tasks.shape), last_return=last_return, t=jnp.zeros((), jnp.int32),
-                            episodes=episodes)
+                            ret=jnp.zeros(tasks.shape), last_return=last_return,
+                            t=jnp.zeros(tasks.shape, jnp.int32), episodes=episodes)
+
+    def restart_ended(self, groups, family: TaskFamily, key_tasks, key_reset, carry: RolloutCarry, ended):
+        """`carry` with the lanes where `ended [L]` (their episode reached the horizon or
+        terminated) on new episodes, the others as they were."""
+        new = self.restart(groups, family, key_tasks, key_reset, carry.ret, carry.episodes + 1)
+        pick = lambda mask: lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+        states = tuple(jax.tree.map(pick(of_group(ended, g)), s_new, s_old)
+                       for g, s_new, s_old in zip(groups, new.states, carry.states))
+        rest = jax.tree.map(pick(ended), new.replace(states=()), carry.replace(states=()))
+        return rest.replace(states=states)
 
     def lanes(self, g: LaneGroup, family: TaskFamily, all_tasks) -> "Lanes":
         """What the lanes of group `g` play, given every lane's task `all_tasks [L]`."""
@@ -412,21 +423,22 @@ class Collector:
         traj = concat_groups([p[0] for p in played], axis=1)
         returns = concat_groups([p[1] for p in played], axis=1).sum(0)
         horizon = self.env.horizon
-        times = (seg.t0 + jnp.arange(self.length)) / horizon
+        times = self.step_times(seg.t0) / horizon
         if carry is None:  # The episode ends at the horizon: the last step is terminal.
             return Rollout(traj.replace(done=traj.done.at[-1].set(True)), seg.tasks, returns,
                            jnp.zeros(seg.tasks.shape), times)
         t_end = seg.t0 + self.length
-        ended = t_end >= horizon
+        at_horizon = t_end >= horizon
         alive = concat_groups([p[3] for p in played])
-        value = concat_groups([self.state_value(g, params, aux, lanes, p[2], t_end)
+        ended = at_horizon | (alive == 0)  # terminated lanes restart here too, not at the horizon
+        value = concat_groups([self.state_value(g, params, aux, lanes, p[2], of_group(t_end, g))
                                for g, lanes, p in zip(groups, seg.lanes, played)])
-        last_value = jnp.where(ended | (alive == 0), 0.0, value)
+        last_value = jnp.where(ended, 0.0, value)
         done = traj.done[-1]
-        traj = traj.replace(done=traj.done.at[-1].set(jnp.where(ended, jnp.ones_like(done), done)))
+        traj = traj.replace(done=traj.done.at[-1].set(jnp.where(at_horizon, jnp.ones_like(done), done)))
         new = carry.replace(states=tuple(p[2] for p in played), alive=alive, ret=carry.ret + returns, t=t_end)
-        new = jax.lax.cond(ended, lambda c: self.restart(groups, family, seg.key_tasks, seg.key_reset, c.ret,
-                                                         c.episodes + 1), lambda c: c, new)
+        new = jax.lax.cond(jnp.any(ended), lambda c: self.restart_ended(groups, family, seg.key_tasks, seg.key_reset,
+                                                                        c, ended), lambda c: c, new)
         return Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
 
     def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
@@ -439,8 +451,12 @@ class Collector:
     # env.step per time step.
 
     def step_inputs(self, key_steps, t0):
-        """The scan's inputs: a key and the episode's step `t` for each of the `length` steps."""
-        return jax.random.split(key_steps, self.length), t0 + jnp.arange(self.length)
+        """The scan's inputs: a key and the episode's step (`step_times`) for each step."""
+        return jax.random.split(key_steps, self.length), self.step_times(t0)
+
+    def step_times(self, t0):
+        """`[T]` or `[T, L]`: the episode's step at each of the `length` steps from `t0` (`[]` or `[L]`)."""
+        return t0 + jnp.arange(self.length).reshape((self.length,) + (1,) * jnp.ndim(t0))
 
     def start_carry(self, state, alive, t0):
         return state, jnp.asarray(self.env.discount, jnp.float32) ** t0, alive
@@ -492,6 +508,11 @@ class Action:
     log_prob: jax.Array
     value: jax.Array
     env_keys: jax.Array
+
+
+def of_group(x, g: LaneGroup):
+    """Group `g`'s lanes of a per-lane array `x [L, ...]`; a scalar as it is."""
+    return x if jnp.ndim(x) == 0 else x[g.lane_start:g.lane_stop]
 
 
 def lane_act_mask(family: TaskFamily, tasks):
@@ -562,7 +583,7 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         data = {"obs": flat(traj.obs), "action": flat(traj.action), "log_prob": flat(traj.log_prob),
                 "advantage": flat(adv), "target": critic_target,
                 "task_id": per_lane(family.task_ids[tasks]), "descriptor": per_lane(family.descriptor[tasks]),
-                "time": flat(jnp.broadcast_to(collected.times[:, None], (length, episodes))),
+                "time": flat(jnp.broadcast_to(collected.times.reshape(length, -1), (length, episodes))),
                 "valid": flat(traj.valid)}
         act_mask = lane_act_mask(family, tasks)
         if act_mask is not None:
@@ -591,7 +612,9 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         if aux.obs is not None:  # after the update, so the batch's log-probs stayed consistent
             aux = aux.replace(obs=_obs_stats().update(aux.obs, traj.raw_obs, std_min_value=1e-3))
         metrics = {k: v.mean() for k, v in stats.items() if k != "nonfinite"}
-        metrics.update(mean_return=collected.returns.mean(), nonfinite=stats["nonfinite"].sum())
+        # Segments: the lanes that finished an episode (NaN before any has).
+        mean_return = collected.returns.mean() if collected.carry is None else jnp.nanmean(collected.returns)
+        metrics.update(mean_return=mean_return, nonfinite=stats["nonfinite"].sum())
         new = state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1, aux=aux,
                             rollout=collected.carry)
         return new, metrics
