@@ -112,9 +112,8 @@ def ours(args, spec) -> dict:
     env, fam, n = spec.env, spec.train, spec.train.n_tasks
     per_task = args.ppo_lanes // (2 * n)  # half the lanes to the generalist, half to the specialists
     cfg = ppo_config(args.epochs, ours_minibatches(args), args.ppo_updates * 1000, ours_unroll(args))
-    policy = POLICY
-    pop = make_population(make_ppo(cfg, env, policy, n, n * per_task),
-                          make_ppo(cfg, env, policy, n, per_task, specialist=True))
+    pop = make_population(make_ppo(cfg, env, POLICY, n, n * per_task),
+                          make_ppo(cfg, env, POLICY, n, per_task, specialist=True))
     state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)
     t0 = time.perf_counter()
     chunk = jax.jit(make_chunk(pop, args.ppo_updates), donate_argnums=0).lower(state, fam).compile()

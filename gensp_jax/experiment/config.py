@@ -48,7 +48,7 @@ class Budget:
 
     def as_dict(self, updates: int, lane_steps: int) -> dict:
         """The stated budget of `updates` updates in which each episode lane plays `lane_steps`
-        env steps (`lane_steps`)."""
+        env steps (the function `lane_steps` of the trainer config)."""
         per_update = self.generalist_episodes + self.n_tasks * self.specialist_episodes
         return {
             "mode": self.mode,
