@@ -138,14 +138,19 @@ def test_eval_restores_same_numbers(finished_run):
         assert again["populations"][pop]["mean"] == pytest.approx(report["populations"][pop]["mean"], abs=1e-6)
 
 
+# PPO's options off their defaults, on segments of episodes (also resumed mid-episode below: the
+# same program, from the program cache).
+PPO_SEGMENTS = ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=state_dependent", "trainer.tanh=true",
+                "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead", "policy.linear_skip=true",
+                "trainer.unroll_length=2"]
+
+
 @pytest.mark.parametrize("overrides", [  # experiment=seed_lab, the default, is `finished_run`
     ["experiment=joint_lqr"],
     ["policy=one_hot"], ["policy=descriptor_mlp"], ["policy=multihead"], ["policy=film"],
     ["budget.mode=matched_total", "budget.episodes_per_update=10", "trainer.task_sampling=random",
      "trainer.lr_schedule=constant"],
-    ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=state_dependent", "trainer.tanh=true",
-     "trainer.normalize_obs=true", "trainer.minibatches=2", "policy=multihead", "policy.linear_skip=true",
-     "trainer.unroll_length=3"],
+    PPO_SEGMENTS,
     ["experiment=seed_lab_ppo", "trainer.minibatches=2"],   # trainer=ppo's own keys at their defaults (descriptor policy, linear skip)
     ["trainer=bc", "trainer.demos_per_task=[1,2,3,4,5]"],
     ["trainer=bc_rl", "trainer.minibatches=2", "trainer.demos_per_task=2", "trainer.bc_pretrain_updates=2"],
@@ -320,7 +325,7 @@ def test_sigterm_checkpoints_and_resume_equals_uninterrupted(tmp_path, cache_dir
 def test_ppo_segments_resume_mid_episode_equals_uninterrupted(tmp_path, cache_dir):
     """PPO with `unroll_length`: the lanes' env states are checkpointed with the rest, so a run
     resumed mid-episode (update 2 of 4: step 4 of 6) ends as the uninterrupted run, to the bit."""
-    over = ["experiment=seed_lab_ppo", "trainer.minibatches=2", "trainer.unroll_length=2"] + TINY
+    over = PPO_SEGMENTS + TINY
     run_dir = tmp_path / "run"
     straight = run_inprocess(over, str(run_dir), cache_dir)
     assert straight["budget"]["env_steps_total"] == 4 * 2 * 5 * 4 * 2  # updates x lanes x steps
