@@ -11,6 +11,7 @@ import os
 import signal
 import threading
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -335,9 +336,9 @@ def count_compiles():
 def _returns_mean(x, axis=None):
     """Mean of training returns over a chunk, skipping NaN (PPO with `unroll_length` reports NaN
     until a lane's first episode has finished); NaN where every entry is."""
-    x = np.asarray(x, np.float64)
-    seen = ~np.isnan(x)
-    return np.where(seen, x, 0.0).sum(axis) / np.where(seen.sum(axis) > 0, seen.sum(axis), np.nan)
+    with warnings.catch_warnings():  # all-NaN slices: "Mean of empty slice"
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(x, axis=axis)
 
 
 def chunk_metrics(step: int, metrics) -> dict:
