@@ -3,7 +3,8 @@
 # its own time limit so a slow part cannot cost the rest. Usage on the GPU machine, after the
 # wheels are installed (../shared/gpu/README.md): bash benchmarks/gpu_batch.sh PART... with
 # PART in diffrollout, diffrollout_graphs, ppo, mjx_raw, mjx_ppo (ours with brax's unroll, and brax),
-# mjx_ppo_whole (ours on whole episodes), profile, sweep; output under $OUT.
+# mjx_ppo_whole (ours on whole episodes), profile,
+# profile_trained (segments; the replay rows and the rows at a trained policy), sweep; output under $OUT.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -19,12 +20,15 @@ for part in "$@"; do
     ppo) timeout 200 python3 benchmarks/bench_ppo.py --sizes lab,large --repeats 2 --out "$OUT" ;;
     mjx_raw) timeout 240 python3 benchmarks/bench_mjx.py --families pendulum,cartpole,reacher,reacher_multi,hopper \
         --lanes 4096,32768 --steps 200 --skip ours,brax --out "$OUT" ;;
-    mjx_ppo) timeout 420 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
+    mjx_ppo) timeout 330 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --out "$OUT" ;;
     mjx_ppo_whole) timeout 200 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --ours-unroll 0 --skip raw,brax --out "$OUT/whole_episodes" ;;
+    profile_trained) timeout 230 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --unroll-length 20 \
+        --minibatches 8 --only raw,collect,population,replay --train-to 150 --train-budget 40 \
+        --profile /tmp/ppo_trace_segments --out "$OUT/profile_segments" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
         --out "$OUT" ;;
     sweep) timeout 300 python3 benchmarks/bench_sweep.py --n-tasks 1,4,16,64 --out "$OUT" ;;

@@ -10,6 +10,15 @@ row is one jitted program, timed as the median of `--repeats` calls after a warm
   gen 1 step  the same with epochs = minibatches = 1: its rollout plus one gradient step
   spec        one PPO update of the N vmapped specialists (lanes / 2N each)
   population  one update of both, as `bench_mjx.py` times it
+  replay      the env alone on the states our policy visits: one whole episode of every lane
+              is played with the generalist's policy (not timed), keeping each step's env state,
+              action and keys; the timed program is a scan of `horizon` env steps, each from the
+              recorded states of that step (no policy, no learning). It is the physics cost of
+              the state distribution that training sees, which `raw`'s random actions need not be.
+
+`--train-to R`: after those rows, the population trains (chunks of 5 updates, at most
+`--train-budget` s) until the generalist's training return reaches R; then `collect`,
+`replay` and `population` are timed again at the trained parameters (rows "... trained").
 
 `--profile DIR`: a jax.profiler trace of one population update, then a table of device time
 per kernel name (top 20), the device-busy fraction of the traced span and the kernel count.
@@ -33,9 +42,13 @@ import jax
 import jax.numpy as jnp
 
 from bench_mjx import POLICY, ppo_config  # the same network and PPO settings as bench_mjx
-from gensp_jax import make_population, vmap_trainer
+import numpy as np
+
+from gensp_jax import make_chunk, make_population, vmap_trainer
+from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks import FAMILIES
 from gensp_jax.train.ppo import Collector, make_networks, make_ppo
+from gensp_jax.train.rollout import lane_groups
 
 
 def timed(fn, args, repeats: int) -> tuple[float, float]:
@@ -53,8 +66,44 @@ def timed(fn, args, repeats: int) -> tuple[float, float]:
     return compile_s, statistics.median(times)
 
 
+def record(collector: Collector, params, aux, family, key):
+    """One whole episode of every lane under the policy `params`: (the lanes' Lanes, the env
+    state before each step `[T, L, ...]`, the env action `[T, L, A]`, the env keys `[T, L]`)."""
+    (g,) = lane_groups(collector.env, family, collector.episodes)
+    seg = collector.open((g,), family, key, None)
+    (lanes,), (state0,) = seg.lanes, seg.states
+
+    def step(state, inputs):
+        key_t, t = inputs
+        act = collector.decide(g, 1, no_sharding, params, aux, lanes, state, key_t, t)
+        u = collector.dist.postprocess(act.u)
+        nxt, _, _ = jax.vmap(g.env.step)(act.env_keys, lanes.lane, state, u)
+        return nxt, (state, u, act.env_keys)
+
+    _, (states, actions, keys) = jax.lax.scan(step, state0, collector.step_inputs(seg.key_steps, seg.t0))
+    return lanes, states, actions, keys
+
+
+def replay(env, lanes, states, actions, keys):
+    """`horizon` vmapped env steps, step t from the recorded `states[t]` with `actions[t]`: the
+    sum of the rewards (so that no step is dead code)."""
+    def step(total, x):
+        state, u, k = x
+        _, reward, _ = jax.vmap(env.step)(k, lanes.lane, state, u)
+        return total + jnp.sum(reward), None
+
+    return jax.lax.scan(step, jnp.zeros(()), (states, actions, keys))[0]
+
+
+def replay_part(collector: Collector, params, aux, family, key):
+    """`replay`'s (fn, args, env steps) for the states that `params`' policy visits."""
+    recorded = jax.block_until_ready(jax.jit(record, static_argnums=0)(collector, params, aux, family, key))
+    return (lambda *r: replay(collector.env, *r)), recorded, collector.episodes * collector.env.horizon
+
+
 def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length: int = 0):
-    """name -> (fn, args, env steps per call)."""
+    """name -> (fn, args, env steps per call); and a function of a population state that gives
+    the rows to time again at its parameters."""
     env, fam, key = spec.env, spec.train, jax.random.PRNGKey(0)
     cfg = ppo_config(epochs, minibatches, 1000, unroll_length)
     per_task = lanes // (2 * n)
@@ -83,7 +132,21 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
     spec_state = specs.init(jax.random.split(key, n), fam.singletons())
     pop = make_population(gen_half, spec_one)
     pop_state = pop.init(key, fam)
-    return {
+    whole = Collector(env, apply, dist, lanes, ppo_config(epochs, minibatches, 1000))
+
+    def at(pop_state):
+        gen = pop_state.generalist
+        return {"collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
+                            (gen.params, gen.aux, fam, key, None if carry is None else widen(gen.rollout)), lanes * L),
+                "replay": replay_part(whole, gen.params, gen.aux, fam, key),
+                "population": (pop.update, (pop_state, fam), 2 * n * per_task * L)}
+
+    def widen(rollout):
+        """The trained generalist's carry has its own lanes; the collect row plays `lanes`."""
+        return carry if rollout is None else jax.tree.map(
+            lambda x: jnp.concatenate([x, x]) if jnp.ndim(x) else x, rollout)
+
+    return pop, at, {
         "raw": (raw, (key,), lanes * T),
         "collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
                     (state.params, state.aux, fam, key, carry), lanes * L),
@@ -91,7 +154,21 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
         "gen 1 step": (one_step.update, (one_step.init(key, fam), fam), n * per_task * L),
         "spec": (specs.update, (spec_state, fam.singletons()), n * per_task * L),
         "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
+        "replay": replay_part(whole, state.params, state.aux, fam, key),
     }
+
+
+def train_to(pop, state, family, threshold: float, budget: float, updates: int = 5) -> dict:
+    """Chunks of `updates` population updates until the generalist's training return reaches
+    `threshold` or `budget` seconds pass: {state, return, updates, s}."""
+    chunk = jax.jit(make_chunk(pop, updates))
+    t0, done, ret = time.perf_counter(), 0, float("nan")
+    while time.perf_counter() - t0 < budget:
+        state, metrics = chunk(state, family)
+        done, ret = done + updates, float(np.asarray(metrics["generalist"]["mean_return"])[-1])
+        if ret >= threshold:
+            break
+    return {"state": state, "return": ret, "updates": done, "s": time.perf_counter() - t0}
 
 
 def kernel_table(trace_dir: str, top: int = 20) -> dict:
@@ -140,24 +217,37 @@ def main():
                    help="steps per lane per update (0: whole episodes); raw stays whole episodes")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
+    p.add_argument("--train-to", type=float, default=0.0,
+                   help="train to this generalist return, then time collect/replay/population again")
+    p.add_argument("--train-budget", type=float, default=60.0, help="seconds of training at most")
     p.add_argument("--profile", default="", help="trace one population update into this directory")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = p.parse_args()
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
     spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
-    table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches, args.unroll_length)
+    pop, at, table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches, args.unroll_length)
     only = set(filter(None, args.only.split(","))) or set(table)
     rows = []
-    print(f"{'part':>12} {'compile s':>9} {'ms/call':>9} {'env-steps/s':>12}", flush=True)
-    for name, (fn, fargs, steps) in table.items():
-        if name not in only:
-            continue
-        compile_s, t = timed(fn, fargs, args.repeats)
-        rows.append({"part": name, "compile_s": compile_s, "s_per_call": t, "env_steps": steps,
-                     "env_steps_per_s": steps / t})
-        print(f"{name:>12} {compile_s:>9.1f} {1e3 * t:>9.1f} {steps / t:>12.3g}", flush=True)
+    print(f"{'part':>20} {'compile s':>9} {'ms/call':>9} {'env-steps/s':>12}", flush=True)
+
+    def run_rows(table, suffix=""):
+        for name, (fn, fargs, steps) in table.items():
+            if name not in only:
+                continue
+            compile_s, t = timed(fn, fargs, args.repeats)
+            rows.append({"part": name + suffix, "compile_s": compile_s, "s_per_call": t, "env_steps": steps,
+                         "env_steps_per_s": steps / t})
+            print(f"{name + suffix:>20} {compile_s:>9.1f} {1e3 * t:>9.1f} {steps / t:>12.3g}", flush=True)
+
+    run_rows(table)
+    trained = None
+    if args.train_to:
+        trained = train_to(pop, table["population"][1][0], spec.train, args.train_to, args.train_budget)
+        print(f"trained: return {trained['return']:.1f} after {trained['updates']} updates, {trained['s']:.1f} s",
+              flush=True)
+        run_rows(at(trained.pop("state")), " trained")
     result = {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind, "args": vars(args),
-              "rows": rows}
+              "rows": rows, "trained": trained}
     if args.profile:
         fn, fargs, _ = table["population"]
         compiled = jax.jit(fn).lower(*fargs).compile()
