@@ -147,7 +147,7 @@ PPO_SEGMENTS = ["trainer=ppo", "trainer.share_encoder=true", "trainer.log_std=st
 
 @pytest.mark.parametrize("overrides", [  # experiment=seed_lab, the default, is `finished_run`
     ["experiment=joint_lqr"],
-    ["policy=one_hot"], ["policy=descriptor_mlp"], ["policy=multihead"], ["policy=film"],
+    ["policy=film"],  # the other policy files: test_every_policy_config_acts (multihead also in PPO_SEGMENTS)
     ["budget.mode=matched_total", "budget.episodes_per_update=10", "trainer.task_sampling=random",
      "trainer.lr_schedule=constant"],
     PPO_SEGMENTS,
@@ -211,6 +211,34 @@ def test_every_experiment_config_validates(name, tmp_path):
     tests and RESULTS.md; the linear ones also run in test_every_config_runs)."""
     exp_cfg, config = compose([f"experiment={name}"], str(tmp_path / "run"), str(tmp_path / "cache"))
     assert exp_cfg.name == name == config["name"]
+
+
+@pytest.mark.parametrize("name", cli.config_groups()["policy"])
+def test_every_policy_config_acts(name, tmp_path):
+    """Every policy file composes into the PolicyConfig it says, whose generalist and specialist
+    nets act on the lab's family with finite actions of the declared shape, the generalist's
+    depending on the task exactly when it has a context (PolicyNet's combinations themselves
+    are in test_policies.py)."""
+    import numpy as np
+    import yaml
+
+    exp_cfg, _ = compose([f"policy={name}"], str(tmp_path / "run"), str(tmp_path / "cache"))
+    with open(os.path.join(cli.CONFIG_DIR, "policy", f"{name}.yaml")) as f:
+        declared = yaml.safe_load(f)
+    pol = exp_cfg.policy
+    assert {k: getattr(pol, k) for k in declared} == {k: tuple(v) if isinstance(v, list) else v
+                                                      for k, v in declared.items()}
+    n, obs_dim, act_dim = 5, 1, 1  # the lab's scalar joints
+    obs = np.ones((n, obs_dim), np.float32)
+    tid, desc = np.arange(n, dtype=np.int32), np.linspace(-1, 1, n, dtype=np.float32)[:, None]
+    for specialist in (False, True):
+        net = pol.build(act_dim, n, specialist=specialist)
+        params = jax.jit(net.init)(jax.random.PRNGKey(0), obs[0], tid[0], desc[0])
+        params = jax.tree.map(lambda x: x + 0.1, params)  # zero-initialized parts active
+        act = np.asarray(jax.jit(jax.vmap(net.apply, (None, 0, 0, 0)))(params, obs, tid, desc))
+        assert act.shape == (n, act_dim) and np.isfinite(act).all()
+        varies = not np.allclose(act, act[0])
+        assert varies == (not specialist and (pol.context != "none" or pol.head == "multihead")), (specialist, act)
 
 
 BAD = [
