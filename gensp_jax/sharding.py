@@ -156,12 +156,28 @@ class Layout:
 
     def state_shardings(self, abstract_state):
         """`NamedSharding`s of a `PopulationState` (or its `eval_shape`): the generalist
-        replicated, every specialist leaf split along its leading `[N]` over `tasks`."""
+        replicated, every specialist leaf split along its leading `[N]` over `tasks`. A carried
+        rollout (PPO's `trainer.unroll_length`: env states and per-lane records) is split by
+        lanes as the collector plays them: the generalist's `[L, ...]` over every device, the
+        specialists' `[N, L, ...]` also over `episodes`; a lane count that does not divide
+        those devices (a group of a several-embodiment family) leaves its lanes whole."""
         tasks = NamedSharding(self.mesh, P(TASK_AXIS))
-        return abstract_state.replace(
-            generalist=jax.tree.map(lambda _: self.replicated, abstract_state.generalist),
-            specialists=jax.tree.map(lambda x: tasks if np.ndim(x) else self.replicated,
-                                     abstract_state.specialists))
+        gen, spec = abstract_state.generalist, abstract_state.specialists
+        gen_sh = jax.tree.map(lambda _: self.replicated, gen)
+        spec_sh = jax.tree.map(lambda x: tasks if np.ndim(x) else self.replicated, spec)
+        if getattr(gen, "rollout", None) is not None:
+            gen_sh = gen_sh.replace(rollout=jax.tree.map(lambda x: self.lanes_split(x, (), AXES), gen.rollout))
+        if getattr(spec, "rollout", None) is not None:
+            spec_sh = spec_sh.replace(rollout=jax.tree.map(
+                lambda x: self.lanes_split(x, (TASK_AXIS,), (EPISODE_AXIS,)), spec.rollout))
+        return abstract_state.replace(generalist=gen_sh, specialists=spec_sh)
+
+    def lanes_split(self, x, lead: tuple, lane_axes: tuple) -> NamedSharding:
+        """`x`'s leading dims split over the mesh axes `lead`, then its lanes (the next dim) over
+        `lane_axes` if they divide it."""
+        devices = int(np.prod([self.mesh.shape[a] for a in lane_axes]))
+        split = np.ndim(x) > len(lead) and np.shape(x)[len(lead)] % devices == 0
+        return NamedSharding(self.mesh, P(*lead, lane_axes) if split else P(*lead))
 
     def abstract(self, abstract_state):
         """`abstract_state` with this layout's shardings: orbax restore targets."""

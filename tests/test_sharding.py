@@ -32,8 +32,9 @@ N = 4
 MESHES = {"1x1": ["mesh.devices=1"], "2x2": ["mesh.devices=4", "mesh.tasks=2"]}
 # PPO with 2 minibatches: 48 samples for the generalist (12 a device), 12 per specialist (6 a device);
 # one network for actor and critic, the smaller program.
+# PPO plays segments of 3 steps, so its env states carry between updates (lane-split on the mesh).
 TRAINERS = {"diffrollout": [], "ppo": ["trainer=ppo", "trainer.epochs=1", "trainer.minibatches=2",
-                                       "trainer.share_encoder=true"]}
+                                       "trainer.share_encoder=true", "trainer.unroll_length=3"]}
 # Programs are compiled with LLVM at -O0 (40% less compile time on CPU; float semantics kept:
 # no fast math), except the diffrollout one on 2x2, which keeps train()'s options so that the run
 # in `test_train_on_a_mesh...` finds it in the compile cache.
@@ -115,13 +116,22 @@ def test_sharded_training_equals_unsharded(trained):
 
 
 def test_state_is_laid_out_on_the_mesh(trained):
-    _, runs = trained
+    algo, runs = trained
     four = runs["2x2"]
-    for leaf in jax.tree.leaves(four.state.generalist):  # parameters replicated on all 4 devices
+    gen, spec = four.state.generalist, four.state.specialists
+    for leaf in jax.tree.leaves(gen.replace(rollout=None)):  # parameters replicated on all 4 devices
         assert leaf.sharding.is_fully_replicated and len(leaf.sharding.device_set) == 4
-    for leaf in jax.tree.leaves(four.state.specialists):  # [N] split over the 2 task-rows of the mesh
+    for leaf in jax.tree.leaves(spec.replace(rollout=None)):  # [N] split over the 2 task-rows of the mesh
         assert leaf.sharding.spec == P(sh.TASK_AXIS)
         assert leaf.addressable_shards[0].data.shape[0] == N // 2
+    # PPO's carried episodes, split by lanes: the generalist's N x 4 over all 4 devices, each
+    # specialist's 4 over the 2 devices of its row.
+    assert (gen.rollout is None) == (spec.rollout is None) == (algo == "diffrollout")
+    for leaf in jax.tree.leaves(gen.rollout):
+        assert leaf.sharding.spec == P(sh.AXES) and leaf.addressable_shards[0].data.shape[0] == N * 4 // 4
+    for leaf in jax.tree.leaves(spec.rollout):
+        assert leaf.sharding.spec == P(sh.TASK_AXIS, sh.EPISODE_AXIS)
+        assert leaf.addressable_shards[0].data.shape[:2] == (N // 2, 4 // 2)
     for leaf in jax.tree.leaves(four.metrics):
         assert leaf.sharding.is_fully_replicated
 
