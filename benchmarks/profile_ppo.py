@@ -10,6 +10,9 @@ row is one jitted program, timed as the median of `--repeats` calls after a warm
   gen 1 step  the same with epochs = minibatches = 1: its rollout plus one gradient step
   spec        one PPO update of the N vmapped specialists (lanes / 2N each)
   population  one update of both, as `bench_mjx.py` times it
+  pop rollout the rollout of that update alone (`ppo.collect_together`: both populations'
+              policies, one env step over all lanes per time step); population - pop rollout
+              is the learning
   replay      the env alone on the states our policy visits: one whole episode of every lane
               is played with the generalist's policy (not timed), keeping each step's env state,
               action and keys; the timed program is a scan of `horizon` env steps, each from the
@@ -47,7 +50,7 @@ import numpy as np
 from gensp_jax import make_chunk, make_population, vmap_trainer
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks import FAMILIES
-from gensp_jax.train.ppo import Collector, make_networks, make_ppo
+from gensp_jax.train.ppo import Collector, collect_together, make_networks, make_ppo, split_keys
 from gensp_jax.train.rollout import lane_groups
 
 
@@ -134,12 +137,19 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
     pop_state = pop.init(key, fam)
     whole = Collector(env, apply, dist, lanes, ppo_config(epochs, minibatches, 1000))
 
+    def pop_rollout(pop_state, fam):
+        """Both populations' rollout of `pop.update(pop_state, fam)`: the generalist's returns."""
+        gen, specs = pop_state.generalist, pop_state.specialists
+        return collect_together(gen_half.parts.collector, spec_one.parts.collector, gen, specs, fam,
+                                split_keys(gen)[1], jax.vmap(split_keys)(specs)[:, 1])[0].returns
+
     def at(pop_state):
         gen = pop_state.generalist
         return {"collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
                             (gen.params, gen.aux, fam, key, None if carry is None else widen(gen.rollout)), lanes * L),
                 "replay": replay_part(whole, gen.params, gen.aux, fam, key),
-                "population": (pop.update, (pop_state, fam), 2 * n * per_task * L)}
+                "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
+                "pop rollout": (pop_rollout, (pop_state, fam), 2 * n * per_task * L)}
 
     def widen(rollout):
         """The trained generalist's carry has its own lanes; the collect row plays `lanes`."""
@@ -154,6 +164,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
         "gen 1 step": (one_step.update, (one_step.init(key, fam), fam), n * per_task * L),
         "spec": (specs.update, (spec_state, fam.singletons()), n * per_task * L),
         "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
+        "pop rollout": (pop_rollout, (pop_state, fam), 2 * n * per_task * L),
         "replay": replay_part(whole, state.params, state.aux, fam, key),
     }
 
