@@ -21,7 +21,7 @@ row is one jitted program, timed as the median of `--repeats` calls after a warm
 
 `--train-to R`: after those rows, the population trains (chunks of 5 updates, at most
 `--train-budget` s) until the generalist's training return reaches R; then `collect`,
-`replay` and `population` are timed again at the trained parameters (rows "... trained").
+`replay`, `population` and `pop rollout` are timed again at the trained state (rows "... trained").
 
 `--profile DIR`: a jax.profiler trace of one population update, then a table of device time
 per kernel name (top 20), the device-busy fraction of the traced span and the kernel count.
@@ -43,10 +43,9 @@ import time
 
 import jax
 import jax.numpy as jnp
-
-from bench_mjx import POLICY, ppo_config  # the same network and PPO settings as bench_mjx
 import numpy as np
 
+from bench_mjx import POLICY, ppo_config  # the same network and PPO settings as bench_mjx
 from gensp_jax import make_chunk, make_population, vmap_trainer
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks import FAMILIES
@@ -105,8 +104,9 @@ def replay_part(collector: Collector, params, aux, family, key):
 
 
 def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length: int = 0):
-    """name -> (fn, args, env steps per call); and a function of a population state that gives
-    the rows to time again at its parameters."""
+    """(the population trainer, a function of a population state that gives the rows to time
+    again at its parameters, the rows): each row name -> (fn, args, env steps per call), or a
+    function that makes it (`replay` records its episodes first)."""
     env, fam, key = spec.env, spec.train, jax.random.PRNGKey(0)
     cfg = ppo_config(epochs, minibatches, 1000, unroll_length)
     per_task = lanes // (2 * n)
@@ -147,7 +147,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
         gen = pop_state.generalist
         return {"collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
                             (gen.params, gen.aux, fam, key, None if carry is None else widen(gen.rollout)), lanes * L),
-                "replay": replay_part(whole, gen.params, gen.aux, fam, key),
+                "replay": lambda: replay_part(whole, gen.params, gen.aux, fam, key),
                 "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
                 "pop rollout": (pop_rollout, (pop_state, fam), 2 * n * per_task * L)}
 
@@ -165,7 +165,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
         "spec": (specs.update, (spec_state, fam.singletons()), n * per_task * L),
         "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
         "pop rollout": (pop_rollout, (pop_state, fam), 2 * n * per_task * L),
-        "replay": replay_part(whole, state.params, state.aux, fam, key),
+        "replay": lambda: replay_part(whole, state.params, state.aux, fam, key),
     }
 
 
@@ -229,7 +229,7 @@ def main():
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
     p.add_argument("--train-to", type=float, default=0.0,
-                   help="train to this generalist return, then time collect/replay/population again")
+                   help="train to this generalist return, then time collect, replay, population and pop rollout again")
     p.add_argument("--train-budget", type=float, default=60.0, help="seconds of training at most")
     p.add_argument("--profile", default="", help="trace one population update into this directory")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
@@ -242,9 +242,10 @@ def main():
     print(f"{'part':>20} {'compile s':>9} {'ms/call':>9} {'env-steps/s':>12}", flush=True)
 
     def run_rows(table, suffix=""):
-        for name, (fn, fargs, steps) in table.items():
+        for name, entry in table.items():
             if name not in only:
                 continue
+            fn, fargs, steps = entry() if callable(entry) else entry
             compile_s, t = timed(fn, fargs, args.repeats)
             rows.append({"part": name + suffix, "compile_s": compile_s, "s_per_call": t, "env_steps": steps,
                          "env_steps_per_s": steps / t})
