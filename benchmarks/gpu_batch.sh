@@ -26,7 +26,7 @@ for part in "$@"; do
     mjx_ppo_whole) timeout 200 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --ours-unroll 0 --skip raw,brax --out "$OUT/whole_episodes" ;;
-    profile_trained) timeout 230 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --unroll-length 20 \
+    profile_trained) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --unroll-length 20 \
         --minibatches 8 --only "raw,collect,population,pop rollout,replay" --train-to 150 --train-budget 40 \
         --profile /tmp/ppo_trace_segments --out "$OUT/profile_segments" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
