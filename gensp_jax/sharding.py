@@ -165,9 +165,9 @@ class Layout:
         gen, spec = abstract_state.generalist, abstract_state.specialists
         gen_sh = jax.tree.map(lambda _: self.replicated, gen)
         spec_sh = jax.tree.map(lambda x: tasks if np.ndim(x) else self.replicated, spec)
-        if getattr(gen, "rollout", None) is not None:
+        if gen.rollout is not None:
             gen_sh = gen_sh.replace(rollout=jax.tree.map(lambda x: self.lanes_split(x, (), AXES), gen.rollout))
-        if getattr(spec, "rollout", None) is not None:
+        if spec.rollout is not None:
             spec_sh = spec_sh.replace(rollout=jax.tree.map(
                 lambda x: self.lanes_split(x, (TASK_AXIS,), (EPISODE_AXIS,)), spec.rollout))
         return abstract_state.replace(generalist=gen_sh, specialists=spec_sh)
