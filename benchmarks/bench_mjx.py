@@ -28,6 +28,7 @@ GPU: python benchmarks/bench_mjx.py   (defaults: 4096,32768 lanes; N=16; inverte
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import statistics
@@ -46,9 +47,18 @@ from gensp_jax.train.ppo import PPOConfig, make_ppo
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
 
-def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
+def solver_kwargs(name: str, solver: str) -> dict:
+    """`--solver I,LS` as the family's MJX solver caps (brax-adapter families; our own models
+    run without constraints, so they take none): {} when unset or not taken."""
+    if not solver or "solver_iterations" not in inspect.signature(FAMILIES[name]).parameters:
+        return {}
+    iterations, ls = (int(v) for v in solver.split(","))
+    return {"solver_iterations": iterations, "ls_iterations": ls}
+
+
+def raw_throughput(name: str, lanes: int, steps: int, repeats: int, solver: str = "") -> dict:
     """A family of several embodiments (`reacher_multi`) steps each arm's lanes as its own batch."""
-    spec = FAMILIES[name](n_tasks=8)
+    spec = FAMILIES[name](n_tasks=8, **solver_kwargs(name, solver))
     env, family = spec.env, spec.train
     groups = lane_groups(env, family, lanes)
 
@@ -81,7 +91,7 @@ def raw_throughput(name: str, lanes: int, steps: int, repeats: int) -> dict:
         times.append(time.perf_counter() - t0)
     t = statistics.median(times)
     frame_skip = getattr(getattr(groups[0].env, "inner", groups[0].env), "frame_skip", 1)
-    return {"family": name, "lanes": lanes, "steps": steps, "compile_s": compile_s,
+    return {"family": name, "lanes": lanes, "steps": steps, "solver": solver_kwargs(name, solver), "compile_s": compile_s,
             "env_steps_per_s": lanes * steps / t, "physics_steps_per_s": lanes * steps * frame_skip / t}
 
 
@@ -156,10 +166,12 @@ def brax_ppo(args, name: str, horizon: int) -> dict:
     import contextlib
     import io
 
+    from gensp_jax.tasks.mjx.brax_adapter import brax_env
+
     with contextlib.redirect_stdout(io.StringIO()):
-        from brax import envs
         from brax.training.agents.ppo import train as ppo
-    env = envs.get_environment(name, backend="mjx")
+    caps = solver_kwargs(name, args.solver)
+    env = brax_env(name, caps.get("solver_iterations"), caps.get("ls_iterations"))
     marks = []
 
     def progress(step, metrics):
@@ -215,6 +227,8 @@ def main():
     p.add_argument("--time-budget", type=float, default=90.0, help="seconds of our training for the threshold")
     p.add_argument("--brax-timesteps", type=int, default=5_000_000)
     p.add_argument("--brax-evals", type=int, default=10)
+    p.add_argument("--solver", default="", help="I,LS: MJX solver caps of brax-adapter families, for raw, ours and "
+                   "brax alike (default: the model's own, 100,50)")
     p.add_argument("--skip", default="", help="comma list of parts to skip: raw,ours,brax")
     p.add_argument("--out", default=RESULTS)
     args = p.parse_args()
@@ -225,7 +239,7 @@ def main():
         print(f"{'family':>18} {'lanes':>6} {'compile s':>9} {'env-steps/s':>12} {'phys-steps/s':>12}")
         for f in args.families.split(","):
             for n in args.lanes.split(","):
-                r = raw_throughput(f, int(n), args.steps, args.repeats)
+                r = raw_throughput(f, int(n), args.steps, args.repeats, args.solver)
                 rows.append(r)
                 print(f"{r['family']:>18} {r['lanes']:>6} {r['compile_s']:>9.1f} {r['env_steps_per_s']:>12.3g} "
                       f"{r['physics_steps_per_s']:>12.3g}", flush=True)
@@ -233,9 +247,10 @@ def main():
         write("raw", {"rows": rows}, args.out)
     rows = []
     ppo_payload = lambda rows: {"ppo_env": args.ppo_env, "horizon": args.horizon, "threshold": args.threshold,
-                                "rows": rows}
+                                "solver": solver_kwargs(args.ppo_env, args.solver), "rows": rows}
     if "ours" not in skip:
-        spec = FAMILIES[args.ppo_env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
+        spec = FAMILIES[args.ppo_env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
+                                      **solver_kwargs(args.ppo_env, args.solver))
         rows.append(ours(args, spec))
         write("ppo", ppo_payload(rows), args.out, quiet=True)  # kept if brax's run is cut short
     if "brax" not in skip:

@@ -4,7 +4,10 @@
 # wheels are installed (../shared/gpu/README.md): bash benchmarks/gpu_batch.sh PART... with
 # PART in diffrollout, diffrollout_graphs, ppo, mjx_raw, mjx_ppo (ours with brax's unroll, and brax),
 # mjx_ppo_whole (ours on whole episodes), profile,
-# profile_trained (segments; the replay rows and the rows at a trained policy), sweep; output under $OUT.
+# profile_trained (segments; the replay rows and the rows at a trained policy), sweep,
+# mjx_raw_ip (inverted_pendulum's raw rate, the model's solver), and mjx_ppo_capped /
+# profile_trained_capped (mjx_ppo / profile_trained with the MJX solver capped at 2 iterations of
+# 5 line-search steps, for raw, ours and brax alike); output under $OUT.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -29,6 +32,14 @@ for part in "$@"; do
     profile_trained) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --unroll-length 20 \
         --minibatches 8 --only "raw,collect,population,pop rollout,replay" --train-to 150 --train-budget 40 \
         --profile /tmp/ppo_trace_segments --out "$OUT/profile_segments" ;;
+    mjx_raw_ip) timeout 120 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
+        --skip ours,brax --out "$OUT/default_solver" ;;
+    mjx_ppo_capped) timeout 360 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
+        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
+        --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --solver 2,5 --out "$OUT/capped" ;;
+    profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
+        --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay" --train-to 150 \
+        --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
         --out "$OUT" ;;
     sweep) timeout 300 python3 benchmarks/bench_sweep.py --n-tasks 1,4,16,64 --out "$OUT" ;;

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bench_mjx import POLICY, ppo_config  # the same network and PPO settings as bench_mjx
+from bench_mjx import POLICY, ppo_config, solver_kwargs  # the same network and PPO settings as bench_mjx
 from gensp_jax import make_chunk, make_population, vmap_trainer
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks import FAMILIES
@@ -231,11 +231,13 @@ def main():
     p.add_argument("--train-to", type=float, default=0.0,
                    help="train to this generalist return, then time collect, replay, population and pop rollout again")
     p.add_argument("--train-budget", type=float, default=60.0, help="seconds of training at most")
+    p.add_argument("--solver", default="", help="I,LS: the env's MJX solver caps (default: the model's own)")
     p.add_argument("--profile", default="", help="trace one population update into this directory")
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = p.parse_args()
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
-    spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0)
+    spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
+                              **solver_kwargs(args.env, args.solver))
     pop, at, table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches, args.unroll_length)
     only = set(filter(None, args.only.split(","))) or set(table)
     rows = []

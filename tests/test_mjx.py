@@ -242,6 +242,38 @@ def test_masked_action_dims_have_no_effect_on_ppo_loss(state_dependent):
     assert float(jnp.max(jnp.abs(g))) == 0.0
 
 
+def test_brax_solver_caps_reach_the_model_and_keep_a_limit_step():
+    """`solver_iterations` / `ls_iterations` set the MJX model's solver caps (the family's too)
+    and reject non-positive values. With one active limit row the constraint cost is quadratic
+    along the Newton direction, so one Newton iteration with a line search lands on the
+    converged answer: a step with the cart pushed into the rail's end matches MuJoCo's default
+    100 / 50 to f32 rounding."""
+    from gensp_jax.tasks.mjx.brax_adapter import brax_env, inverted_pendulum
+
+    default, capped = brax_env("inverted_pendulum"), brax_env("inverted_pendulum", 1, 4)
+    assert (default.sys.opt.iterations, default.sys.opt.ls_iterations) == (100, 50)
+    assert (capped.sys.opt.iterations, capped.sys.opt.ls_iterations) == (1, 4)
+    fam_env = inverted_pendulum(n_tasks=2, solver_iterations=2).env.brax_env
+    assert (fam_env.sys.opt.iterations, fam_env.sys.opt.ls_iterations) == (2, 50)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="solver_iterations must be a positive integer"):
+            brax_env("inverted_pendulum", bad)
+
+    def limit_step(env):
+        state = env.reset(jax.random.PRNGKey(0))
+        pipe = state.pipeline_state
+        state = state.replace(pipeline_state=pipe.replace(qpos=pipe.qpos.at[0].set(0.999),
+                                                          qvel=pipe.qvel.at[0].set(2.0)))
+        nxt = env.step(state, jnp.array([1.0])).pipeline_state
+        return nxt.qpos, nxt.qvel
+
+    (q0, v0), (q1, v1) = (jax.tree.map(np.asarray, jax.jit(lambda: limit_step(e))()) for e in (default, capped))
+
+    assert q0[0] > 1.0  # the limit is active (soft: the cart sinks into it)
+    np.testing.assert_allclose(q1, q0, atol=1e-5)
+    np.testing.assert_allclose(v1, v0, atol=1e-4)
+
+
 @pytest.mark.slow
 def test_brax_adapter_wraps_brax_env_and_trains():
     """brax's MJX inverted pendulum with the pole mass per task: PPO (generalist + specialists)

@@ -9,3 +9,5 @@ seed: 0
 tasks: null              # rows [torso_mass, friction]
 heldout_tasks: null
 n_heldout: 8
+solver_iterations: null  # MJX constraint-solver caps (null: the model's 100 / 50); see brax_env
+ls_iterations: null

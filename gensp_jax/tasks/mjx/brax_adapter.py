@@ -74,11 +74,28 @@ class BraxTaskEnv:
         return state.inner.obs
 
 
-def brax_env(name: str, **kwargs):
-    """`brax.envs.get_environment(name, backend="mjx", **kwargs)` (quiet import)."""
+def brax_env(name: str, solver_iterations: int | None = None, ls_iterations: int | None = None, **kwargs):
+    """`brax.envs.get_environment(name, backend="mjx", **kwargs)` (quiet import), its constraint
+    solver capped at `solver_iterations` iterations of `ls_iterations` line-search steps each
+    (None keeps the model's own; MuJoCo's defaults are 100 and 50).
+
+    MJX runs both loops as `lax.while_loop`s that stop once the solver has converged. Under vmap
+    a while loop runs until its slowest lane is done, so one lane against a joint limit makes
+    every lane of the batch iterate: a trained policy that drives some carts to the rail's end
+    slows the whole batch (benchmarks/RESULTS.md). Low caps, as MuJoCo Playground's MJX models
+    set (1-4 and 4-8), bound that cost; at a cap the solver may stop short of convergence, so the
+    contact and limit forces may differ."""
+    for field, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations)):
+        if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            raise ValueError(f"{field} must be a positive integer or None, got {value!r}")
     with contextlib.redirect_stdout(io.StringIO()):
         from brax import envs
-        return envs.get_environment(name, backend="mjx", **kwargs)
+        env = envs.get_environment(name, backend="mjx", **kwargs)
+    caps = {f"opt.{k}": v for k, v in (("iterations", solver_iterations), ("ls_iterations", ls_iterations))
+            if v is not None}
+    if caps:
+        env.sys = env.sys.tree_replace(caps)
+    return env
 
 
 def brax_family(name: str, env, override, params_fn, names, train_raw, heldout_raw, horizon: int,
@@ -86,7 +103,10 @@ def brax_family(name: str, env, override, params_fn, names, train_raw, heldout_r
     """A `FamilySpec` of a brax env: raw task parameters `[N, C]` (the descriptor), `params_fn(raw)
     -> params [N, ...]` (what `override(sys, task)` reads). The env's system is copied to host
     arrays (see `MJXEnv.model`); each traced step turns them back into in-program constants."""
-    obs_size, act_size = int(env.observation_size), int(env.action_size)
+    # brax's `observation_size` runs `reset` eagerly (hundreds of small compiles: ~20 s on a
+    # CPU); its shape needs no computation.
+    obs_size = int(jax.eval_shape(env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+    act_size = int(env.action_size)
     env = copy.copy(env)
     with jax.ensure_compile_time_eval():
         env.sys = host_arrays(env.sys)
@@ -113,16 +133,16 @@ def hopper_override(torso: int):
 
 def hopper(n_tasks: int = 8, torso_mass: tuple = (2.5, 5.0), friction: tuple = (0.6, 1.2),
            horizon: int = 200, gamma: float = 0.99, seed: int = 0, tasks=None, heldout_tasks=None,
-           n_heldout: int = 8):
+           n_heldout: int = 8, solver_iterations: int | None = None, ls_iterations: int | None = None):
     """brax's MJX hopper with per-task torso mass (default model: 3.53 kg) and friction (0.9).
-    Descriptor: [torso_mass, friction]."""
+    Descriptor: [torso_mass, friction]. `solver_iterations`, `ls_iterations`: see `brax_env`."""
     import mujoco
 
     ranges = [check_range("torso_mass", torso_mass), check_range("friction", friction)]
     train = sample_tasks(ranges, n_tasks, seed) if tasks is None else explicit_tasks("tasks", tasks, 2)
     held = (sample_tasks(ranges, n_heldout, seed + 1) if heldout_tasks is None
             else explicit_tasks("heldout_tasks", heldout_tasks, 2))
-    env = brax_env("hopper")
+    env = brax_env("hopper", solver_iterations, ls_iterations)
     torso = mujoco.mj_name2id(env.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
 
     def params(raw):
@@ -141,13 +161,16 @@ class PoleParams:
 
 
 def inverted_pendulum(n_tasks: int = 4, pole_mass: tuple = (2.0, 8.0), horizon: int = 100,
-                      gamma: float = 0.99, seed: int = 0, n_heldout: int = 4):
+                      gamma: float = 0.99, seed: int = 0, n_heldout: int = 4,
+                      solver_iterations: int | None = None, ls_iterations: int | None = None):
     """brax's MJX inverted pendulum (cart-pole balance) with the pole mass varied (model: ~5 kg);
-    the small brax example for the adapter (tests, quick checks). Descriptor: [pole_mass]."""
+    the small brax example for the adapter (tests, quick checks) and the throughput benchmarks'
+    env. Descriptor: [pole_mass]. `solver_iterations`, `ls_iterations`: see `brax_env` (the
+    cart's rail has limits at +-1)."""
     import mujoco
 
     ranges = [check_range("pole_mass", pole_mass)]
-    env = brax_env("inverted_pendulum")
+    env = brax_env("inverted_pendulum", solver_iterations, ls_iterations)
     pole = mujoco.mj_name2id(env.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, "pole")
 
     def override(sys, task: PoleParams):
