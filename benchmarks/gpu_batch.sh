@@ -30,7 +30,7 @@ for part in "$@"; do
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --ours-unroll 0 --skip raw,brax --out "$OUT/whole_episodes" ;;
     profile_trained) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --unroll-length 20 \
-        --minibatches 8 --only "raw,collect,population,pop rollout,replay" --train-to 150 --train-budget 40 \
+        --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 --train-budget 40 \
         --profile /tmp/ppo_trace_segments --out "$OUT/profile_segments" ;;
     mjx_raw_ip) timeout 120 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --skip ours,brax --out "$OUT/default_solver" ;;
@@ -38,7 +38,7 @@ for part in "$@"; do
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --solver 2,5 --out "$OUT/capped" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
-        --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay" --train-to 150 \
+        --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
         --out "$OUT" ;;

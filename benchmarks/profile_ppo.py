@@ -13,6 +13,11 @@ row is one jitted program, timed as the median of `--repeats` calls after a warm
   pop rollout the rollout of that update alone (`ppo.collect_together`: both populations'
               policies, one env step over all lanes per time step); population - pop rollout
               is the learning
+  learn together / learn apart
+              that update's learning alone, from one recorded joint rollout: both
+              populations' minibatch steps in one loop (`ppo.learn_together`, what the
+              population update runs), or the generalist's `learn` then the specialists'
+              (timed last, after any trained rows)
   replay      the env alone on the states our policy visits: one whole episode of every lane
               is played with the generalist's policy (not timed), keeping each step's env state,
               action and keys; the timed program is a scan of `horizon` env steps, each from the
@@ -49,7 +54,7 @@ from bench_mjx import POLICY, ppo_config, solver_kwargs  # the same network and 
 from gensp_jax import make_chunk, make_population, vmap_trainer
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks import FAMILIES
-from gensp_jax.train.ppo import Collector, collect_together, make_networks, make_ppo, split_keys
+from gensp_jax.train.ppo import Collector, collect_together, learn_together, make_networks, make_ppo, split_keys
 from gensp_jax.train.rollout import lane_groups
 
 
@@ -143,6 +148,20 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
         return collect_together(gen_half.parts.collector, spec_one.parts.collector, gen, specs, fam,
                                 split_keys(gen)[1], jax.vmap(split_keys)(specs)[:, 1])[0].returns
 
+    def learn_part(together: bool):
+        """`learn together` / `learn apart`'s (fn, args, env steps), on one recorded joint rollout."""
+        gen, specs = pop_state.generalist, pop_state.specialists
+        keys_g, keys_s = split_keys(gen), jax.vmap(split_keys)(specs)
+        collected = jax.block_until_ready(jax.jit(lambda g, s, f: collect_together(
+            gen_half.parts.collector, spec_one.parts.collector, g, s, f, keys_g[1], keys_s[:, 1]))(gen, specs, fam))
+
+        def learn(g, s, f, cg, cs):
+            if together:
+                return learn_together(gen_half.parts.learning, spec_one.parts.learning, g, s, f, cg, cs,
+                                      keys_g, keys_s)
+            return (gen_half.parts.learn(g, f, cg, keys_g), jax.vmap(spec_one.parts.learn)(s, f.singletons(), cs, keys_s))
+        return learn, (gen, specs, fam, *collected), 2 * n * per_task * L
+
     def at(pop_state):
         gen = pop_state.generalist
         return {"collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
@@ -166,6 +185,8 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
         "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
         "pop rollout": (pop_rollout, (pop_state, fam), 2 * n * per_task * L),
         "replay": lambda: replay_part(whole, state.params, state.aux, fam, key),
+        "learn together": lambda: learn_part(True),
+        "learn apart": lambda: learn_part(False),
     }
 
 
@@ -253,13 +274,15 @@ def main():
                          "env_steps_per_s": steps / t})
             print(f"{name + suffix:>20} {compile_s:>9.1f} {1e3 * t:>9.1f} {steps / t:>12.3g}", flush=True)
 
-    run_rows(table)
+    learning = {k: v for k, v in table.items() if k.startswith("learn")}  # last: a run cut short keeps the rest
+    run_rows({k: v for k, v in table.items() if k not in learning})
     trained = None
     if args.train_to:
         trained = train_to(pop, table["population"][1][0], spec.train, args.train_to, args.train_budget)
         print(f"trained: return {trained['return']:.1f} after {trained['updates']} updates, {trained['s']:.1f} s",
               flush=True)
         run_rows(at(trained.pop("state")), " trained")
+    run_rows(learning)
     result = {"backend": jax.default_backend(), "device": jax.devices()[0].device_kind, "args": vars(args),
               "rows": rows, "trained": trained}
     if args.profile:

@@ -147,10 +147,11 @@ class _CountingEnv:
 @pytest.mark.parametrize("unroll_length", [0, 3])
 def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     """The generalist's and the specialists' lanes are played in one rollout, one env.step per
-    time step for both (`collect_together`); the result is the two separate rollouts': the
-    generalist bitwise, the vmapped specialists to float32 reassociation (~1e-7 relative
-    measured: XLA batches their policy and env arithmetic differently). With segments of
-    episodes, over an episode's two segments and the next one's first (restart included)."""
+    time step for both (`collect_together`), and their minibatch steps run in one loop
+    (`learn_together`); the result is the two separate updates': the generalist bitwise, the
+    vmapped specialists to float32 reassociation (~1e-7 relative measured: XLA batches their
+    policy and env arithmetic differently). With segments of episodes, over an episode's two
+    segments and the next one's first (restart included)."""
     spec = scalar_linear(n_tasks=3, horizon=6)
     env = _CountingEnv(spec.env)
     cfg = PPOConfig(updates=3, epochs=2, minibatches=2, unroll_length=unroll_length)
@@ -169,6 +170,9 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
         jax.tree.map(np.testing.assert_array_equal, (a.generalist, ma["generalist"]), (b.generalist, mb["generalist"]))
         jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7),
                      (a.specialists, ma["specialists"]), (b.specialists, mb["specialists"]))
+    epoch_loops = lambda t: sum(e.primitive.name == "scan" and e.params["length"] == cfg.epochs
+                                for e in jax.make_jaxpr(t.update)(state, fam).jaxpr.eqns)
+    assert (epoch_loops(together), epoch_loops(apart)) == (1, 2)  # (the horizon is 6, no other loop of 2)
 
 
 def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():

@@ -565,10 +565,8 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
             loss = loss + bc_loss
         return loss, stats
 
-    def learn(state: TrainState, family: TaskFamily, collected: Rollout, keys):
-        """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
-        `split_keys(state)`."""
-        key, _, key_perm, key_bc = keys
+    def prepare(state: TrainState, family: TaskFamily, collected: Rollout, keys) -> "LearnInputs":
+        """The learning's inputs from a rollout: advantages, value targets and the flat samples."""
         traj, tasks = collected.traj, collected.tasks
         adv, target = compute_gae(traj.reward * cfg.reward_scale, traj.value, traj.done, collected.last_value,
                                   env.discount, cfg.gae_lambda)
@@ -588,36 +586,52 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         act_mask = lane_act_mask(family, tasks)
         if act_mask is not None:
             data["act_mask"] = per_lane(act_mask)
-        alpha = 1.0 if bc is None else bc.alpha(state.step)
+        alpha = jnp.ones(()) if bc is None else bc.alpha(state.step)
+        return LearnInputs(data=data, aux=aux, alpha=alpha, epoch_keys=jax.random.split(keys[2], cfg.epochs))
 
-        def minibatch(carry, inputs):
-            params, opt_state = carry
-            batch, k = inputs
-            (loss, stats), grads = jax.value_and_grad(minibatch_loss, has_aux=True)(
-                params, batch, family, alpha, k)
-            updates, opt_state = optimizer.update(grads, opt_state, params)
-            params = optax.apply_updates(params, updates)
-            stats = {**stats, "loss": loss, "grad_norm": optax.tree.norm(grads),
-                     "nonfinite": nonfinite_flag(opt_state)}
-            return (params, opt_state), stats
+    def epoch_batches(inputs: "LearnInputs", key_epoch):
+        """One epoch's minibatches `[minibatches, samples / minibatches, ...]` and their keys."""
+        key_order, key_mb = jax.random.split(key_epoch)
+        order = jax.random.permutation(key_order, n_samples).reshape(cfg.minibatches, -1)
+        batches = shard_lanes(jax.tree.map(lambda x: x[order], inputs.data), axis=1)
+        return batches, jax.random.split(key_mb, cfg.minibatches)
 
-        def epoch(carry, key_epoch):
-            key_order, key_mb = jax.random.split(key_epoch)
-            order = jax.random.permutation(key_order, n_samples).reshape(cfg.minibatches, -1)
-            batches = shard_lanes(jax.tree.map(lambda x: x[order], data), axis=1)
-            return jax.lax.scan(minibatch, carry, (batches, jax.random.split(key_mb, cfg.minibatches)))
+    def minibatch(carry, batch, key, family: TaskFamily, alpha):
+        """One clipped-surrogate step: `carry` = (params, opt_state)."""
+        params, opt_state = carry
+        (loss, stats), grads = jax.value_and_grad(minibatch_loss, has_aux=True)(params, batch, family, alpha, key)
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        stats = {**stats, "loss": loss, "grad_norm": optax.tree.norm(grads), "nonfinite": nonfinite_flag(opt_state)}
+        return (params, opt_state), stats
 
-        (params, opt_state), stats = jax.lax.scan(
-            epoch, (state.params, state.opt_state), jax.random.split(key_perm, cfg.epochs))
+    def finish(state: TrainState, collected: Rollout, inputs: "LearnInputs", keys, params, opt_state, stats):
+        """The next state and the update's metrics after the minibatch steps (`stats` `[E, M]`)."""
+        aux = inputs.aux
         if aux.obs is not None:  # after the update, so the batch's log-probs stayed consistent
-            aux = aux.replace(obs=_obs_stats().update(aux.obs, traj.raw_obs, std_min_value=1e-3))
+            aux = aux.replace(obs=_obs_stats().update(aux.obs, collected.traj.raw_obs, std_min_value=1e-3))
         metrics = {k: v.mean() for k, v in stats.items() if k != "nonfinite"}
         # Segments: the lanes that finished an episode (NaN before any has).
         mean_return = collected.returns.mean() if collected.carry is None else jnp.nanmean(collected.returns)
         metrics.update(mean_return=mean_return, nonfinite=stats["nonfinite"].sum())
-        new = state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1, aux=aux,
+        new = state.replace(params=params, opt_state=opt_state, key=keys[0], step=state.step + 1, aux=aux,
                             rollout=collected.carry)
         return new, metrics
+
+    learning = Learning(cfg.epochs, cfg.minibatches, prepare, epoch_batches, minibatch, finish)
+
+    def learn(state: TrainState, family: TaskFamily, collected: Rollout, keys):
+        """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
+        `split_keys(state)`."""
+        inputs = prepare(state, family, collected, keys)
+
+        def epoch(carry, key_epoch):
+            batches, keys_mb = epoch_batches(inputs, key_epoch)
+            step = lambda c, x: minibatch(c, x[0], x[1], family, inputs.alpha)
+            return jax.lax.scan(step, carry, (batches, keys_mb))
+
+        (params, opt_state), stats = jax.lax.scan(epoch, (state.params, state.opt_state), inputs.epoch_keys)
+        return finish(state, collected, inputs, keys, params, opt_state, stats)
 
     def update(state: TrainState, family: TaskFamily):
         keys = split_keys(state)
@@ -627,7 +641,7 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         out, _ = apply(state.params, collector.normalize(state.aux, obs), task_id, descriptor)
         return dist.mode(out, state.params.get("log_std"))
 
-    return Trainer(init=init, update=update, act=act, parts=PPOParts(collector, learn))
+    return Trainer(init=init, update=update, act=act, parts=PPOParts(collector, learn, learning))
 
 
 def split_keys(state: TrainState):
@@ -635,17 +649,80 @@ def split_keys(state: TrainState):
     return jax.random.split(state.key, 4)
 
 
+@struct.dataclass
+class LearnInputs:
+    """An update's learning inputs (`Learning.prepare`): the flat samples `data` `{name: [S,
+    ...]}` (S = steps x lanes), the statistics `aux` with this batch's value targets, the RL
+    loss weight `alpha` `[]` (BC+RL's schedule, else 1) and the epochs' keys `[epochs, 2]`."""
+
+    data: dict
+    aux: Any
+    alpha: jax.Array
+    epoch_keys: jax.Array
+
+
+class Learning(NamedTuple):
+    """A PPO trainer's learning in pieces: `prepare(state, family, collected, keys) ->
+    LearnInputs`; per epoch `epoch_batches(inputs, key_epoch) -> (batches [M, S / M, ...], keys
+    [M, 2])`; per minibatch `minibatch((params, opt_state), batch, key, family, alpha) ->
+    ((params, opt_state), stats)`; `finish(state, collected, inputs, keys, params, opt_state,
+    stats [E, M]) -> (state, metrics)`. `learn_together` runs two trainers' minibatch steps in
+    one loop."""
+
+    epochs: int
+    minibatches: int
+    prepare: Callable
+    epoch_batches: Callable
+    minibatch: Callable
+    finish: Callable
+
+
+def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_state: TrainState,
+                   family: TaskFamily, collected_gen: Rollout, collected_spec: Rollout, keys_gen, keys_spec):
+    """The generalist's `learn` and the N specialists' vmapped `learn` (state leaves, rollouts and
+    `keys_spec` lead with `[N]`; specialist i on `family.singletons()` i) with both populations'
+    minibatch steps in one scan: epochs x minibatches loop iterations instead of twice that, and
+    on a GPU, where a small network's step is bound by kernel launches, XLA can fuse the two
+    steps' independent kernels. Same keys and arithmetic as the two separate calls.
+    -> ((gen state, metrics), (specialists' states, metrics `[N]`))."""
+    singles = family.singletons()
+    in_g = gen.prepare(gen_state, family, collected_gen, keys_gen)
+    in_s = jax.vmap(spec.prepare)(spec_state, singles, collected_spec, keys_spec)
+    lead = lambda tree, axis: jax.tree.map(lambda x: jnp.moveaxis(x, axis, 0), tree)
+    step_spec = jax.vmap(spec.minibatch)
+
+    def epoch(carry, keys):
+        batches_g, mb_g = gen.epoch_batches(in_g, keys[0])
+        batches_s, mb_s = jax.vmap(spec.epoch_batches)(in_s, keys[1])  # [N, M, ...]
+
+        def step(carry, x):
+            carry_g, stats_g = gen.minibatch(carry[0], x[0], x[1], family, in_g.alpha)
+            carry_s, stats_s = step_spec(carry[1], x[2], x[3], singles, in_s.alpha)
+            return (carry_g, carry_s), (stats_g, stats_s)
+
+        return jax.lax.scan(step, carry, (batches_g, mb_g, lead(batches_s, 1), lead(mb_s, 1)))
+
+    init = ((gen_state.params, gen_state.opt_state), (spec_state.params, spec_state.opt_state))
+    ((params_g, opt_g), (params_s, opt_s)), (stats_g, stats_s) = jax.lax.scan(
+        epoch, init, (in_g.epoch_keys, lead(in_s.epoch_keys, 1)))
+    return (gen.finish(gen_state, collected_gen, in_g, keys_gen, params_g, opt_g, stats_g),
+            jax.vmap(spec.finish)(spec_state, collected_spec, in_s, keys_spec, params_s, opt_s, lead(stats_s, 2)))
+
+
 class PPOParts(NamedTuple):
     """A PPO trainer's update in two halves (`Trainer.parts`): `collector.collect`, then
-    `learn(state, family, collected, split_keys(state))`. `make_population` uses them to play
-    the generalist's and the specialists' lanes together (`collect_together`)."""
+    `learn(state, family, collected, split_keys(state))` (`learning`: the same in pieces).
+    `make_population` uses them to play the generalist's and the specialists' lanes together
+    (`collect_together`) and to learn in one loop (`learn_together`)."""
 
     collector: Collector
     learn: Callable
+    learning: Learning
 
     def update_with(self, specialist: "PPOParts", gen_state: TrainState, spec_state: TrainState,
                     family: TaskFamily):
-        """Both populations' update with one rollout (`collect_together`); None where that does
+        """Both populations' update with one rollout (`collect_together`) and, where their epochs and
+        minibatches match, one loop of minibatch steps (`learn_together`); None where that does
         not apply (several embodiments, a mesh of several devices, other envs), so the caller
         updates them one after the other."""
         gen, spec = self.collector, specialist.collector
@@ -656,6 +733,10 @@ class PPOParts(NamedTuple):
         singles = family.singletons()
         collected_gen, collected_spec = collect_together(gen, spec, gen_state, spec_state, family,
                                                          keys_gen[1], keys_spec[:, 1])
+        mine, theirs = self.learning, specialist.learning
+        if (mine.epochs, mine.minibatches) == (theirs.epochs, theirs.minibatches):
+            return learn_together(mine, theirs, gen_state, spec_state, family, collected_gen, collected_spec,
+                                  keys_gen, keys_spec)
         return (self.learn(gen_state, family, collected_gen, keys_gen),
                 jax.vmap(specialist.learn)(spec_state, singles, collected_spec, keys_spec))
 
