@@ -206,6 +206,8 @@ def test_bad_physics_config_is_one_line():
         build(validate({**base, "family": {"name": "cartpole", "start": "sideways"}}))
     with pytest.raises(ConfigError, match="family.n_links"):
         build(validate({**base, "family": {"name": "reacher", "n_links": 4}}))
+    with pytest.raises(ConfigError, match="family.solver_iterations: must be a positive integer"):
+        build(validate({**base, "family": {"name": "hopper", "solver_iterations": 0}}))
 
 
 @pytest.mark.parametrize("state_dependent", [False, True])
@@ -256,7 +258,7 @@ def test_brax_solver_caps_reach_the_model_and_keep_a_limit_step():
     fam_env = inverted_pendulum(n_tasks=2, solver_iterations=2).env.brax_env
     assert (fam_env.sys.opt.iterations, fam_env.sys.opt.ls_iterations) == (2, 50)
     for bad in (0, -1, 1.5, True):
-        with pytest.raises(ValueError, match="solver_iterations must be a positive integer"):
+        with pytest.raises(ValueError, match="family.solver_iterations: must be a positive integer"):
             brax_env("inverted_pendulum", bad)
 
     def limit_step(env):

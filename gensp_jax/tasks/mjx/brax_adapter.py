@@ -87,7 +87,7 @@ def brax_env(name: str, solver_iterations: int | None = None, ls_iterations: int
     contact and limit forces may differ."""
     for field, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations)):
         if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-            raise ValueError(f"{field} must be a positive integer or None, got {value!r}")
+            raise ValueError(f"family.{field}: must be a positive integer or null, got {value!r}")
     with contextlib.redirect_stdout(io.StringIO()):
         from brax import envs
         env = envs.get_environment(name, backend="mjx", **kwargs)
