@@ -4,7 +4,7 @@ MJX's constraint solver and its line search are `lax.while_loop`s that stop at c
 Under vmap a while loop runs until its slowest lane is done, so a few lanes against a joint
 limit make every lane of the batch iterate. On brax's inverted pendulum (the throughput
 benchmarks' env; the cart's rail has limits at +-1), for each solver setting (`--solvers`,
-"I,LS" pairs; "default" is the model's own, MuJoCo's 100 iterations of 50 line-search steps):
+"I,LS" pairs, after "default": the model's own, MuJoCo's 100 iterations of 50 line-search steps):
 
 1. step: ms per jitted, vmapped env step (no force) of `--lanes` lanes from the reset states,
    with `k` of them moved to the rail's end (x = 0.999, moving outward at 2 m/s), k in
@@ -101,18 +101,12 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--lanes", type=int, default=512)
     p.add_argument("--steps", type=int, default=100)
-    p.add_argument("--solvers", default="default,2,5,1,4", help="'default' and I,LS pairs, comma-joined")
+    p.add_argument("--solvers", default="2,5 1,4", help="I,LS pairs, space-separated (the model's own always runs first)")
     p.add_argument("--at-limit", default="", help="lane counts at the rail's end (default: 0,1,lanes/16,lanes)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--out", default=RESULTS)
     args = p.parse_args()
-    items = args.solvers.split(",")
-    settings, i = [], 0
-    while i < len(items):
-        settings.append(items[i] if items[i] == "default" else f"{items[i]},{items[i + 1]}")
-        i += 1 if items[i] == "default" else 2
-    if settings[0] != "default":
-        settings.insert(0, "default")
+    settings = ["default"] + [x for x in args.solvers.split() if x != "default"]
     ks = [int(k) for k in args.at_limit.split(",")] if args.at_limit else [0, 1, args.lanes // 16, args.lanes]
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
     steps, rolls = {}, {}
