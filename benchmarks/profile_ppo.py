@@ -159,7 +159,8 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
             if together:
                 return learn_together(gen_half.parts.learning, spec_one.parts.learning, g, s, f, cg, cs,
                                       keys_g, keys_s)
-            return (gen_half.parts.learn(g, f, cg, keys_g), jax.vmap(spec_one.parts.learn)(s, f.singletons(), cs, keys_s))
+            return (gen_half.parts.learning.learn(g, f, cg, keys_g),
+                    jax.vmap(spec_one.parts.learning.learn)(s, f.singletons(), cs, keys_s))
         return learn, (gen, specs, fam, *collected), 2 * n * per_task * L
 
     def at(pop_state):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -173,6 +175,9 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     epoch_loops = lambda t: sum(e.primitive.name == "scan" and e.params["length"] == cfg.epochs
                                 for e in jax.make_jaxpr(t.update)(state, fam).jaxpr.eqns)
     assert (epoch_loops(together), epoch_loops(apart)) == (1, 2)  # (the horizon is 6, no other loop of 2)
+    # Specialists with other loop lengths still share the rollout, and learn in their own loop.
+    other = make_ppo(dataclasses.replace(cfg, minibatches=4), env, pol, 3, 4, specialist=True)
+    assert epoch_loops(make_population(gen, other)) == 2
 
 
 def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():

@@ -620,28 +620,16 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
 
     learning = Learning(cfg.epochs, cfg.minibatches, prepare, epoch_batches, minibatch, finish)
 
-    def learn(state: TrainState, family: TaskFamily, collected: Rollout, keys):
-        """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
-        `split_keys(state)`."""
-        inputs = prepare(state, family, collected, keys)
-
-        def epoch(carry, key_epoch):
-            batches, keys_mb = epoch_batches(inputs, key_epoch)
-            step = lambda c, x: minibatch(c, x[0], x[1], family, inputs.alpha)
-            return jax.lax.scan(step, carry, (batches, keys_mb))
-
-        (params, opt_state), stats = jax.lax.scan(epoch, (state.params, state.opt_state), inputs.epoch_keys)
-        return finish(state, collected, inputs, keys, params, opt_state, stats)
-
     def update(state: TrainState, family: TaskFamily):
         keys = split_keys(state)
-        return learn(state, family, collector.collect(state.params, state.aux, family, keys[1], state.rollout), keys)
+        collected = collector.collect(state.params, state.aux, family, keys[1], state.rollout)
+        return learning.learn(state, family, collected, keys)
 
     def act(state: TrainState, obs, task_id, descriptor):
         out, _ = apply(state.params, collector.normalize(state.aux, obs), task_id, descriptor)
         return dist.mode(out, state.params.get("log_std"))
 
-    return Trainer(init=init, update=update, act=act, parts=PPOParts(collector, learn, learning))
+    return Trainer(init=init, update=update, act=act, parts=PPOParts(collector, learning))
 
 
 def split_keys(state: TrainState):
@@ -666,8 +654,8 @@ class Learning(NamedTuple):
     LearnInputs`; per epoch `epoch_batches(inputs, key_epoch) -> (batches [M, S / M, ...], keys
     [M, 2])`; per minibatch `minibatch((params, opt_state), batch, key, family, alpha) ->
     ((params, opt_state), stats)`; `finish(state, collected, inputs, keys, params, opt_state,
-    stats [E, M]) -> (state, metrics)`. `learn_together` runs two trainers' minibatch steps in
-    one loop."""
+    stats [E, M]) -> (state, metrics)`. `learn` runs them for one population; `learn_together`
+    runs two trainers' minibatch steps in one loop."""
 
     epochs: int
     minibatches: int
@@ -675,6 +663,19 @@ class Learning(NamedTuple):
     epoch_batches: Callable
     minibatch: Callable
     finish: Callable
+
+    def learn(self, state: TrainState, family: TaskFamily, collected: Rollout, keys):
+        """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
+        `split_keys(state)`; `epochs` x `minibatches` steps (`lax.scan` over both)."""
+        inputs = self.prepare(state, family, collected, keys)
+
+        def epoch(carry, key_epoch):
+            batches, keys_mb = self.epoch_batches(inputs, key_epoch)
+            step = lambda c, x: self.minibatch(c, x[0], x[1], family, inputs.alpha)
+            return jax.lax.scan(step, carry, (batches, keys_mb))
+
+        (params, opt_state), stats = jax.lax.scan(epoch, (state.params, state.opt_state), inputs.epoch_keys)
+        return self.finish(state, collected, inputs, keys, params, opt_state, stats)
 
 
 def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_state: TrainState,
@@ -711,12 +712,11 @@ def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_st
 
 class PPOParts(NamedTuple):
     """A PPO trainer's update in two halves (`Trainer.parts`): `collector.collect`, then
-    `learn(state, family, collected, split_keys(state))` (`learning`: the same in pieces).
-    `make_population` uses them to play the generalist's and the specialists' lanes together
-    (`collect_together`) and to learn in one loop (`learn_together`)."""
+    `learning.learn(state, family, collected, split_keys(state))`. `make_population` uses them
+    to play the generalist's and the specialists' lanes together (`collect_together`) and to
+    learn in one loop (`learn_together`)."""
 
     collector: Collector
-    learn: Callable
     learning: Learning
 
     def update_with(self, specialist: "PPOParts", gen_state: TrainState, spec_state: TrainState,
@@ -730,15 +730,14 @@ class PPOParts(NamedTuple):
                 and is_unsharded(spec.shard) and len(lane_groups(gen.env, family, gen.episodes)) == 1):
             return None
         keys_gen, keys_spec = split_keys(gen_state), jax.vmap(split_keys)(spec_state)
-        singles = family.singletons()
         collected_gen, collected_spec = collect_together(gen, spec, gen_state, spec_state, family,
                                                          keys_gen[1], keys_spec[:, 1])
         mine, theirs = self.learning, specialist.learning
         if (mine.epochs, mine.minibatches) == (theirs.epochs, theirs.minibatches):
             return learn_together(mine, theirs, gen_state, spec_state, family, collected_gen, collected_spec,
                                   keys_gen, keys_spec)
-        return (self.learn(gen_state, family, collected_gen, keys_gen),
-                jax.vmap(specialist.learn)(spec_state, singles, collected_spec, keys_spec))
+        return (mine.learn(gen_state, family, collected_gen, keys_gen),
+                jax.vmap(theirs.learn)(spec_state, family.singletons(), collected_spec, keys_spec))
 
 
 def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spec_state: TrainState,
