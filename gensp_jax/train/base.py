@@ -67,13 +67,41 @@ def make_optimizer(lr: float, schedule: str, final_fraction: float, total_steps:
                    max_grad_norm: float, max_consecutive_nonfinite: int) -> optax.GradientTransformation:
     """Global-norm clip, then Adam (constant or cosine-decayed learning rate over `total_steps`
     optimizer steps); steps with non-finite gradients are skipped and counted
-    (`optax.apply_if_finite`)."""
+    (`skip_nonfinite`)."""
     if schedule == "cosine":
         lr = optax.cosine_decay_schedule(lr, total_steps, alpha=final_fraction)
     inner = optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
-    return optax.apply_if_finite(inner, max_consecutive_nonfinite)
+    return skip_nonfinite(inner, max_consecutive_nonfinite)
+
+
+def skip_nonfinite(inner: optax.GradientTransformation, max_consecutive: int) -> optax.GradientTransformation:
+    """`optax.apply_if_finite`'s rule with its state (`optax.ApplyIfFiniteState`, so
+    `nonfinite_flag` and checkpoints read the same): a step whose gradients hold a NaN or an
+    inf changes nothing and is counted, until `max_consecutive` in a row, after which steps
+    apply again. The choice is a `jnp.where` per leaf instead of optax's `lax.cond`: outside
+    vmap, XLA runs a conditional on a GPU by copying its predicate to the host and waiting for
+    it, once per optimizer step, while a select leaves the step's kernels queued. The inner
+    update runs either way (a finite step runs it too), so the arithmetic is the same."""
+
+    def init(params):
+        return optax.ApplyIfFiniteState(notfinite_count=jnp.zeros([], jnp.int32),
+                                        last_finite=jnp.array(True, jnp.bool_),
+                                        total_notfinite=jnp.zeros([], jnp.int32), inner_state=inner.init(params))
+
+    def update(updates, state, params=None):
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(updates)]))
+        count = jnp.where(finite, 0, optax.safe_increment(state.notfinite_count))
+        apply = finite | (count > max_consecutive)
+        new_updates, new_inner = inner.update(updates, state.inner_state, params)
+        pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)
+        return pick(new_updates, optax.tree.zeros_like(updates)), optax.ApplyIfFiniteState(
+            notfinite_count=count, last_finite=finite,
+            total_notfinite=jnp.where(finite, state.total_notfinite, optax.safe_increment(state.total_notfinite)),
+            inner_state=pick(new_inner, state.inner_state))
+
+    return optax.GradientTransformation(init, update)
 
 
 def nonfinite_flag(opt_state) -> jax.Array:
-    """1.0 if the last optimizer step was skipped for non-finite gradients (`apply_if_finite`)."""
+    """1.0 if the last optimizer step was skipped for non-finite gradients (`skip_nonfinite`)."""
     return 1.0 - opt_state.last_finite.astype(jnp.float32)

@@ -522,19 +522,23 @@ def lane_act_mask(family: TaskFamily, tasks):
 
 
 def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
-             specialist: bool = False, bc=None, shard_lanes=no_sharding) -> Trainer:
+             specialist: bool = False, bc=None, shard_lanes=no_sharding,
+             optimizer: optax.GradientTransformation | None = None) -> Trainer:
     """PPO `Trainer` over `episodes` lanes per update. `bc(apply, dist) -> bc.BCTerm` adds the
     behavior-cloning loss for BC+RL. Each of the `episodes` lanes plays `cfg.unroll_length`
     steps per update (0: a whole episode). Metrics per update: loss, mean_return (the mean of
     `Rollout.returns`), value_loss, entropy, approx_kl, clip_frac, grad_norm, nonfinite (skipped
     optimizer steps).
     shard_lanes: `sharding.LaneSharding` placing the lanes and each minibatch's samples on a
-    device mesh (default: none)."""
+    device mesh (default: none).
+    optimizer: an optax transformation in place of `make_optimizer`'s from `cfg` (its state
+    must be `skip_nonfinite`'s, which the `nonfinite` metric reads)."""
     init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
     bc = None if bc is None else bc(apply, dist)
     steps_per_update = cfg.epochs * cfg.minibatches
-    optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction,
-                               cfg.updates * steps_per_update, cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
+    optimizer = optimizer or make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction,
+                                            cfg.updates * steps_per_update, cfg.max_grad_norm,
+                                            cfg.max_consecutive_nonfinite)
     if cfg.unroll_length < 0 or (cfg.unroll_length and env.horizon % cfg.unroll_length):
         raise ValueError(f"trainer.unroll_length: {cfg.unroll_length} must be 0 (whole episodes) or divide "
                          f"the horizon {env.horizon}")
@@ -655,7 +659,7 @@ class Learning(NamedTuple):
     [M, 2])`; per minibatch `minibatch((params, opt_state), batch, key, family, alpha) ->
     ((params, opt_state), stats)`; `finish(state, collected, inputs, keys, params, opt_state,
     stats [E, M]) -> (state, metrics)`. `learn` runs them for one population; `learn_together`
-    runs two trainers' minibatch steps in one loop."""
+    runs two trainers' minibatch steps in one loop. `unroll`: the minibatch scan's (`lax.scan`)."""
 
     epochs: int
     minibatches: int
@@ -663,6 +667,7 @@ class Learning(NamedTuple):
     epoch_batches: Callable
     minibatch: Callable
     finish: Callable
+    unroll: int = 1
 
     def learn(self, state: TrainState, family: TaskFamily, collected: Rollout, keys):
         """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
@@ -672,7 +677,7 @@ class Learning(NamedTuple):
         def epoch(carry, key_epoch):
             batches, keys_mb = self.epoch_batches(inputs, key_epoch)
             step = lambda c, x: self.minibatch(c, x[0], x[1], family, inputs.alpha)
-            return jax.lax.scan(step, carry, (batches, keys_mb))
+            return jax.lax.scan(step, carry, (batches, keys_mb), unroll=self.unroll)
 
         (params, opt_state), stats = jax.lax.scan(epoch, (state.params, state.opt_state), inputs.epoch_keys)
         return self.finish(state, collected, inputs, keys, params, opt_state, stats)
@@ -701,7 +706,7 @@ def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_st
             carry_s, stats_s = step_spec(carry[1], x[2], x[3], singles, in_s.alpha)
             return (carry_g, carry_s), (stats_g, stats_s)
 
-        return jax.lax.scan(step, carry, (batches_g, mb_g, lead(batches_s, 1), lead(mb_s, 1)))
+        return jax.lax.scan(step, carry, (batches_g, mb_g, lead(batches_s, 1), lead(mb_s, 1)), unroll=gen.unroll)
 
     init = ((gen_state.params, gen_state.opt_state), (spec_state.params, spec_state.opt_state))
     ((params_g, opt_g), (params_s, opt_s)), (stats_g, stats_s) = jax.lax.scan(

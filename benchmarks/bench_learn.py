@@ -1,0 +1,127 @@
+"""The learning half of one population PPO update, under optimizer and loop variants.
+
+`profile_ppo.py`'s `learn together` row: both populations' epochs x minibatches steps
+(`ppo.learn_together`) on one recorded joint rollout of `bench_mjx.py`'s PPO setting (a
+brax-adapter family, N tasks, `--lanes` lanes: half to the generalist, half split over the N
+specialists). On a GPU these steps are small kernels, so their count and any host round-trip
+set the time. Each variant is one jitted program, the median of `--repeats` calls:
+
+  cond    clip + Adam under `optax.apply_if_finite`, whose `lax.cond` (the generalist's; the
+          vmapped specialists' becomes a select) waits on the host once per step
+  select  the same rule as a `jnp.where` per leaf (`base.skip_nonfinite`, the library's default)
+  flat    select, with clip + Adam on the parameters flattened into one vector (`optax.flatten`)
+
+each with the minibatch scan unrolled by every factor in `--unrolls`. All variants start from
+the same parameters and rollout; the table gives the largest parameter difference to the first.
+`--profile DIR`: a jax.profiler trace of each program: its device kernels and busy time.
+
+  python benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --profile $OUT/trace
+  CPU check: python benchmarks/bench_learn.py --lanes 128 --n-tasks 2 --horizon 40 --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+import jax
+import numpy as np
+import optax
+
+from bench_mjx import POLICY, ppo_config, solver_kwargs
+from gensp_jax import make_population
+from gensp_jax.tasks import FAMILIES
+from gensp_jax.train.base import skip_nonfinite
+from gensp_jax.train.ppo import collect_together, learn_together, make_ppo, split_keys
+from profile_ppo import kernel_table, timed
+
+VARIANTS = ("cond", "select", "flat")
+
+
+def optimizer(variant: str, cfg) -> optax.GradientTransformation:
+    """`base.make_optimizer`'s clip + constant-rate Adam with the variant's non-finite skip."""
+    inner = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    if variant == "cond":
+        return optax.apply_if_finite(inner, cfg.max_consecutive_nonfinite)
+    return skip_nonfinite(optax.flatten(inner) if variant == "flat" else inner, cfg.max_consecutive_nonfinite)
+
+
+def learn_program(spec, lanes: int, n: int, cfg, variant: str, unroll: int):
+    """(fn, args) of `learn_together` for the variant, on a joint rollout from the initial state."""
+    env, fam = spec.env, spec.train
+    per_task = lanes // (2 * n)
+    opt = optimizer(variant, cfg)
+    gen = make_ppo(cfg, env, POLICY, n, n * per_task, optimizer=opt)
+    spec_one = make_ppo(cfg, env, POLICY, n, per_task, specialist=True, optimizer=opt)
+    state = jax.jit(make_population(gen, spec_one).init)(jax.random.PRNGKey(0), fam)
+    g, s = state.generalist, state.specialists
+    keys_g, keys_s = split_keys(g), jax.vmap(split_keys)(s)
+    collected = jax.jit(lambda g, s, f: collect_together(gen.parts.collector, spec_one.parts.collector, g, s, f,
+                                                         keys_g[1], keys_s[:, 1]))(g, s, fam)
+    learn_g, learn_s = gen.parts.learning._replace(unroll=unroll), spec_one.parts.learning._replace(unroll=unroll)
+
+    def learn(g, s, f, cg, cs):
+        (g, mg), (s, ms) = learn_together(learn_g, learn_s, g, s, f, cg, cs, keys_g, keys_s)
+        return (g.params, s.params), (mg, ms)
+
+    return learn, (g, s, fam, *collected), 2 * n * per_task * (cfg.unroll_length or env.horizon)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="inverted_pendulum")
+    p.add_argument("--n-tasks", type=int, default=16)
+    p.add_argument("--lanes", type=int, default=4096)
+    p.add_argument("--horizon", type=int, default=200)
+    p.add_argument("--epochs", type=int, default=4)
+    p.add_argument("--minibatches", type=int, default=8)
+    p.add_argument("--unroll-length", type=int, default=20, help="steps per lane per update")
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--unrolls", default="1,8", help="comma list of the minibatch scan's unroll factors")
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--solver", default="", help="I,LS: the env's MJX solver caps (default: the model's own)")
+    p.add_argument("--profile", default="", help="trace each program into a directory under this one")
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+    args = p.parse_args()
+    print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
+    spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
+                              **solver_kwargs(args.env, args.solver))
+    cfg = ppo_config(args.epochs, args.minibatches, 1000, args.unroll_length)
+    rows, first = [], None
+    print(f"{'variant':>8} {'unroll':>6} {'compile s':>9} {'ms/call':>8} {'env-steps/s':>11} {'max |dparam|':>12}"
+          f" {'kernels':>8} {'busy ms':>8}", flush=True)
+    for variant in args.variants.split(","):
+        for unroll in map(int, args.unrolls.split(",")):
+            fn, fargs, steps = learn_program(spec, args.lanes, args.n_tasks, cfg, variant, unroll)
+            compile_s, t = timed(fn, fargs, args.repeats)
+            compiled = jax.jit(fn).lower(*fargs).compile()
+            params = jax.block_until_ready(compiled(*fargs))[0]
+            first = params if first is None else first
+            diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+                       for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(first)))
+            row = {"variant": variant, "unroll": unroll, "compile_s": compile_s, "s_per_call": t, "env_steps": steps,
+                   "env_steps_per_s": steps / t, "max_abs_param_diff": diff}
+            if args.profile:
+                trace_dir = os.path.join(args.profile, f"{variant}_{unroll}")
+                with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+                    jax.block_until_ready(compiled(*fargs))
+                kt = kernel_table(trace_dir, top=8)
+                row["profile"] = kt
+            kt = row.get("profile", {})
+            print(f"{variant:>8} {unroll:>6} {compile_s:>9.1f} {1e3 * t:>8.2f} {steps / t:>11.3g} {diff:>12.2g}"
+                  f" {kt.get('kernels', '-'):>8} {kt.get('busy_us', float('nan')) / 1e3:>8.2f}", flush=True)
+            rows.append(row)
+    for row in rows:
+        for name, us, count in row.get("profile", {}).get("top", []):
+            print(f"{row['variant']:>8} {row['unroll']:>2} {us / 1e3:>8.2f} ms {count:>6} x  {name[:80]}")
+    os.makedirs(args.out, exist_ok=True)
+    path = os.path.join(args.out, f"learn_{jax.default_backend()}.json")
+    with open(path, "w") as f:
+        json.dump({"backend": jax.default_backend(), "device": jax.devices()[0].device_kind,
+                   "jax": jax.__version__, "args": vars(args), "rows": rows}, f, indent=1)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
