@@ -8,7 +8,8 @@
 # mjx_raw_ip (inverted_pendulum's raw rate, the model's solver), and mjx_ppo_capped /
 # profile_trained_capped (mjx_ppo / profile_trained with the MJX solver capped at 2 iterations of
 # 5 line-search steps, for raw, ours and brax alike), learn (bench_learn.py: the learning's optimizer
-# and loop variants, capped solver, with a kernel profile of each); output under $OUT.
+# and loop variants, capped solver, with a kernel profile of each; then two of them with CUDA graphs
+# over while loops, and one with the minibatch loop unrolled); output under $OUT.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -41,11 +42,15 @@ for part in "$@"; do
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
         --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
-    learn) timeout 420 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --unrolls 1,8 \
-        --profile /tmp/learn_trace --out "$OUT/learn" ;;
+    learn) timeout 240 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --unrolls 1 \
+        --profile /tmp/learn_trace --out "$OUT/learn"
+      XLA_FLAGS="$WHILE_GRAPHS" timeout 120 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 \
+        --variants select,flat --unrolls 1 --out "$OUT/learn_graphs"
+      timeout 90 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --variants select \
+        --unrolls 8 --out "$OUT/learn_unroll" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
         --out "$OUT" ;;
     sweep) timeout 300 python3 benchmarks/bench_sweep.py --n-tasks 1,4,16,64 --out "$OUT" ;;
     *) echo "unknown part $part" ;;
-  esac 2>&1 | grep -v -i "warning" | tail -25
+  esac 2>&1 | grep -v -i "warning" | tail -60
 done
