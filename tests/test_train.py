@@ -12,6 +12,7 @@ from gensp_jax.oracles import lqr
 from gensp_jax.policies.networks import PolicyConfig
 from gensp_jax.population import make_chunk, make_population, vmap_trainer
 from gensp_jax.tasks import scalar_linear
+from gensp_jax.train.base import skip_nonfinite
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
 from gensp_jax.train.rollout import family_returns, lane_tasks
 
@@ -241,6 +242,35 @@ def test_nonfinite_update_is_skipped(spec, generalist):
     assert float(metrics["nonfinite"]) == 0.0 and np.isfinite(float(metrics["loss"]))
     assert _max_abs_diff(good.params, bad.params) > 0
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(good.params))
+
+
+def test_skip_nonfinite_is_apply_if_finite_without_a_conditional():
+    """Our skip keeps optax.apply_if_finite's rule and state: over steps with NaN gradients,
+    including more in a row than allowed (then the NaN step applies), params and optimizer
+    states equal optax's exactly; and its update has no `cond` (a host wait per step on a GPU)."""
+    inner = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2))
+    ours, theirs = skip_nonfinite(inner, 2), optax.apply_if_finite(inner, 2)
+    params = {"w": jnp.linspace(-1.0, 1.0, 6).reshape(3, 2), "b": jnp.zeros(2)}
+    a = b = params
+    sa, sb = ours.init(params), theirs.init(params)
+    assert jax.tree.structure(sa) == jax.tree.structure(sb)
+    for i in range(8):
+        g = jax.tree.map(lambda x: (x + 0.5) * (i + 1.0) * 0.3, params)
+        if i in (2, 4, 5, 6):  # one skipped step, then three in a row: the third applies
+            g["w"] = g["w"].at[0, 0].set(jnp.nan)
+        ua, sa = jax.jit(ours.update)(g, sa, a)
+        ub, sb = jax.jit(theirs.update)(g, sb, b)
+        a, b = optax.apply_updates(a, ua), optax.apply_updates(b, ub)
+        for x, y in zip(jax.tree.leaves((a, sa)), jax.tree.leaves((b, sb))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(sa.total_notfinite) == 4 and int(sa.notfinite_count) == 0
+    assert np.isnan(np.asarray(a["w"])).any()  # the step past the limit applied
+
+    def primitives(opt):
+        jaxpr = jax.make_jaxpr(opt.update)(params, opt.init(params), params)
+        return {e.primitive.name for e in jaxpr.jaxpr.eqns}
+
+    assert "cond" in primitives(theirs) and "cond" not in primitives(ours)
 
 
 def test_nonfinite_specialist_does_not_affect_others(spec, specialists):
