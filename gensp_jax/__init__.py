@@ -6,7 +6,8 @@ Public API (shapes in each docstring):
   `PaddedEnv` (one embodiment in common `[obs_dim]` / `[act_dim]` spaces), `EmbodimentEnv`.
 - policies: `PolicyNet`, `PolicyConfig`, `head_penalty`.
 - training: `make_diffrollout`, `DiffRolloutConfig`, `TrainState`, `Trainer`;
-  `make_population`, `vmap_trainer`, `make_chunk`, `PopulationState`.
+  `make_population`, `vmap_trainer`, `make_chunk`, `PopulationState`; optimizers:
+  `make_optimizer` (clip + Adam), `skip_nonfinite` (skips steps with non-finite gradients).
 - oracles: `lqr` (Riccati, exact linear-policy returns, DARE, series gain), `linear_baselines`,
   `oracle_returns`.
 - evaluation: `task_returns`, `per_task_estimates`, `summarize`, `decomposition`.
@@ -26,7 +27,7 @@ from gensp_jax.population import PopulationState, make_chunk, make_population, v
 from gensp_jax.sharding import LaneSharding, Layout, MeshConfig, make_layout
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
 from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv
-from gensp_jax.train.base import Trainer, TrainState
+from gensp_jax.train.base import Trainer, TrainState, make_optimizer, skip_nonfinite
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
 from gensp_jax.sweep_vmap import (EvalUnits, FlatDemos, SweepValues, flatten_demos, make_flat_bc, make_sweep_chunk,
                                   pad_family, unit_returns)
@@ -34,7 +35,7 @@ from gensp_jax.sweep_vmap import (EvalUnits, FlatDemos, SweepValues, flatten_dem
 __all__ = [
     "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2", "EmbodimentEnv", "PaddedEnv",
     "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
-    "make_population", "vmap_trainer", "Trainer", "TrainState", "DiffRolloutConfig",
+    "make_population", "vmap_trainer", "Trainer", "TrainState", "make_optimizer", "skip_nonfinite", "DiffRolloutConfig",
     "make_diffrollout", "lqr", "linear_baselines", "oracle_returns", "decomposition",
     "per_task_estimates", "summarize", "task_returns", "Context", "RouterConfig", "TaskPolicy",
     "export_policy", "route",

@@ -369,7 +369,7 @@ def test_ppo_segments_resume_mid_episode_equals_uninterrupted(tmp_path, cache_di
 
 def test_nonfinite_state_is_named_and_never_checkpointed(tmp_path, capsys, monkeypatch):
     """An overflowing task (a = 1e30): that specialist and the generalist (which trains on every
-    task) go non-finite once apply_if_finite gives up; the run stops with one line, exit 3,
+    task) go non-finite once skip_nonfinite gives up; the run stops with one line, exit 3,
     and no checkpoint of the bad state exists."""
     run_dir = tmp_path / "nan"
     monkeypatch.setattr(sys, "argv", ["gensp-train", "family.a_values=[0.9,1e30]", "trainer.updates=40",
