@@ -6,8 +6,8 @@ brax-adapter family, N tasks, `--lanes` lanes: half to the generalist, half spli
 specialists). On a GPU these steps are small kernels, so their count and any host round-trip
 set the time. Each variant is one jitted program, the median of `--repeats` calls:
 
-  cond    clip + Adam under `optax.apply_if_finite`, whose `lax.cond` (the generalist's; the
-          vmapped specialists' becomes a select) waits on the host once per step
+  cond    clip + Adam under `optax.apply_if_finite`, whose `lax.cond` is an XLA conditional
+          in each of the generalist's steps (the vmapped specialists' becomes a select)
   select  the same rule as a `jnp.where` per leaf (`base.skip_nonfinite`, the library's default)
   flat    select, with clip + Adam on the parameters flattened into one vector (`optax.flatten`)
 
@@ -16,7 +16,7 @@ the same parameters and rollout; the table gives the largest parameter differenc
 `--profile DIR`: a jax.profiler trace of each program: its device kernels and busy time.
 
   python benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --profile $OUT/trace
-  CPU check: python benchmarks/bench_learn.py --lanes 128 --n-tasks 2 --horizon 40 --repeats 2
+  this CPU: python benchmarks/bench_learn.py --lanes 512 --n-tasks 4 --solver 2,5 --unrolls 1 --repeats 7
 """
 
 from __future__ import annotations

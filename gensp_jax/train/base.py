@@ -78,9 +78,10 @@ def skip_nonfinite(inner: optax.GradientTransformation, max_consecutive: int) ->
     """`optax.apply_if_finite`'s rule with its state (`optax.ApplyIfFiniteState`, so
     `nonfinite_flag` and checkpoints read the same): a step whose gradients hold a NaN or an
     inf changes nothing and is counted, until `max_consecutive` in a row, after which steps
-    apply again. The choice is a `jnp.where` per leaf instead of optax's `lax.cond`: outside
-    vmap, XLA runs a conditional on a GPU by copying its predicate to the host and waiting for
-    it, once per optimizer step, while a select leaves the step's kernels queued. The inner
+    apply again. The choice is a `jnp.where` per leaf instead of optax's `lax.cond`. Outside
+    vmap (a generalist's step) that cond is an XLA conditional once per optimizer step, which
+    on a GPU can read its predicate on the host and copy its operands (jax-ml/jax#5986: cond
+    inside scan much slower on GPU); a select is one more fused elementwise op. The inner
     update runs either way (a finite step runs it too), so the arithmetic is the same."""
 
     def init(params):
