@@ -531,8 +531,9 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
     optimizer steps).
     shard_lanes: `sharding.LaneSharding` placing the lanes and each minibatch's samples on a
     device mesh (default: none).
-    optimizer: an optax transformation in place of `make_optimizer`'s from `cfg` (its state
-    must be `skip_nonfinite`'s, which the `nonfinite` metric reads)."""
+    optimizer: an optax transformation in place of `make_optimizer`'s from `cfg`; its state is
+    an `optax.ApplyIfFiniteState` (`skip_nonfinite(...)` or `optax.apply_if_finite(...)`), which
+    the `nonfinite` metric reads."""
     init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
     bc = None if bc is None else bc(apply, dist)
     steps_per_update = cfg.epochs * cfg.minibatches
