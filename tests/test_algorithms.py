@@ -7,6 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from gensp_jax import PolicyConfig, make_population, scalar_linear, vmap_trainer
@@ -130,6 +131,36 @@ def test_vmapped_ppo_specialists_equal_solo_runs():
         for _ in range(3):
             solo, _ = jax.jit(one.update)(solo, fam.take(jnp.array([i])).replace(task_ids=jnp.zeros(1, jnp.int32)))
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=2e-5), state.params, solo.params)
+
+
+def _primitives(jaxpr) -> set:
+    """The primitive names in a jaxpr and in every jaxpr nested in its equations' params."""
+    names = set()
+    for eqn in jaxpr.eqns:
+        names.add(eqn.primitive.name)
+        for value in eqn.params.values():
+            for sub in value if isinstance(value, (tuple, list)) else (value,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    names |= _primitives(inner)
+    return names
+
+
+def test_ppo_takes_an_optimizer_and_its_default_update_has_no_cond():
+    """`make_ppo(optimizer=...)` swaps the transformation: optax.apply_if_finite over the same
+    clip + Adam gives the default's update (to float32 rounding), but its update holds a
+    `cond`, which the default (`skip_nonfinite`) leaves out of the whole PPO update."""
+    spec = scalar_linear(n_tasks=3, horizon=5)
+    cfg = PPOConfig(updates=3, epochs=2, minibatches=2, lr_schedule="constant")
+    pol = PolicyConfig(context="descriptor", head_hidden=(8,))
+    inner = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    ours = make_ppo(cfg, spec.env, pol, 3, 8)
+    theirs = make_ppo(cfg, spec.env, pol, 3, 8, optimizer=optax.apply_if_finite(inner, cfg.max_consecutive_nonfinite))
+    state = ours.init(jax.random.PRNGKey(0), spec.train)
+    (a, ma), (b, mb) = jax.jit(ours.update)(state, spec.train), jax.jit(theirs.update)(state, spec.train)
+    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), (a, ma), (b, mb))
+    primitives = lambda t: _primitives(jax.make_jaxpr(t.update)(state, spec.train).jaxpr)
+    assert "cond" in primitives(theirs) and "cond" not in primitives(ours)
 
 
 class _CountingEnv:
