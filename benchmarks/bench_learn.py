@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import time
 
 import jax
 import numpy as np
@@ -34,7 +35,7 @@ from gensp_jax import make_population
 from gensp_jax.tasks import FAMILIES
 from gensp_jax.train.base import skip_nonfinite
 from gensp_jax.train.ppo import collect_together, learn_together, make_ppo, split_keys
-from profile_ppo import kernel_table, timed
+from profile_ppo import kernel_table, median_time
 
 VARIANTS = ("cond", "select", "flat")
 
@@ -94,8 +95,10 @@ def main():
     for variant in args.variants.split(","):
         for unroll in map(int, args.unrolls.split(",")):
             fn, fargs, steps = learn_program(spec, args.lanes, args.n_tasks, cfg, variant, unroll)
-            compile_s, t = timed(fn, fargs, args.repeats)
+            t0 = time.perf_counter()
             compiled = jax.jit(fn).lower(*fargs).compile()
+            compile_s = time.perf_counter() - t0
+            t = median_time(compiled, fargs, args.repeats)
             params = jax.block_until_ready(compiled(*fargs))[0]
             first = params if first is None else first
             diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))

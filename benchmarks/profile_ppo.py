@@ -63,6 +63,11 @@ def timed(fn, args, repeats: int) -> tuple[float, float]:
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
+    return compile_s, median_time(compiled, args, repeats)
+
+
+def median_time(compiled, args, repeats: int) -> float:
+    """Median s per call of the compiled program on `args`, after one warm-up call."""
     out = jax.block_until_ready(compiled(*args))
     times = []
     for _ in range(repeats):
@@ -70,7 +75,7 @@ def timed(fn, args, repeats: int) -> tuple[float, float]:
         out = jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t0)
     del out
-    return compile_s, statistics.median(times)
+    return statistics.median(times)
 
 
 def record(collector: Collector, params, aux, family, key):
