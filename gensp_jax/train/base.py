@@ -94,11 +94,10 @@ def skip_nonfinite(inner: optax.GradientTransformation, max_consecutive: int) ->
         count = jnp.where(finite, 0, optax.safe_increment(state.notfinite_count))
         apply = finite | (count > max_consecutive)
         new_updates, new_inner = inner.update(updates, state.inner_state, params)
-        pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(apply, a, b), new, old)
-        return pick(new_updates, optax.tree.zeros_like(updates)), optax.ApplyIfFiniteState(
+        return optax.tree.where(apply, new_updates, optax.tree.zeros_like(updates)), optax.ApplyIfFiniteState(
             notfinite_count=count, last_finite=finite,
             total_notfinite=jnp.where(finite, state.total_notfinite, optax.safe_increment(state.total_notfinite)),
-            inner_state=pick(new_inner, state.inner_state))
+            inner_state=optax.tree.where(apply, new_inner, state.inner_state))
 
     return optax.GradientTransformation(init, update)
 

@@ -537,9 +537,9 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
     init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
     bc = None if bc is None else bc(apply, dist)
     steps_per_update = cfg.epochs * cfg.minibatches
-    optimizer = optimizer or make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction,
-                                            cfg.updates * steps_per_update, cfg.max_grad_norm,
-                                            cfg.max_consecutive_nonfinite)
+    if optimizer is None:
+        optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction, cfg.updates * steps_per_update,
+                                   cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
     if cfg.unroll_length < 0 or (cfg.unroll_length and env.horizon % cfg.unroll_length):
         raise ValueError(f"trainer.unroll_length: {cfg.unroll_length} must be 0 (whole episodes) or divide "
                          f"the horizon {env.horizon}")
