@@ -133,23 +133,12 @@ def test_vmapped_ppo_specialists_equal_solo_runs():
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=2e-5), state.params, solo.params)
 
 
-def _primitives(jaxpr) -> set:
-    """The primitive names in a jaxpr and in every jaxpr nested in its equations' params."""
-    names = set()
-    for eqn in jaxpr.eqns:
-        names.add(eqn.primitive.name)
-        for value in eqn.params.values():
-            for sub in value if isinstance(value, (tuple, list)) else (value,):
-                inner = getattr(sub, "jaxpr", sub)
-                if hasattr(inner, "eqns"):
-                    names |= _primitives(inner)
-    return names
-
-
 def test_ppo_takes_an_optimizer_and_its_default_update_has_no_cond():
     """`make_ppo(optimizer=...)` swaps the transformation: optax.apply_if_finite over the same
-    clip + Adam gives the default's update (to float32 rounding), but its update holds a
-    `cond`, which the default (`skip_nonfinite`) leaves out of the whole PPO update."""
+    clip + Adam gives the default's update (to float32 rounding), but its lowered update holds
+    a conditional (`stablehlo.case`, in every minibatch step), which the default
+    (`skip_nonfinite`) leaves out of the PPO update on whole episodes. (With segments one
+    conditional per update stays: the restart of ended lanes in `Collector.close`.)"""
     spec = scalar_linear(n_tasks=3, horizon=5)
     cfg = PPOConfig(updates=3, epochs=2, minibatches=2, lr_schedule="constant")
     pol = PolicyConfig(context="descriptor", head_hidden=(8,))
@@ -159,8 +148,8 @@ def test_ppo_takes_an_optimizer_and_its_default_update_has_no_cond():
     state = ours.init(jax.random.PRNGKey(0), spec.train)
     (a, ma), (b, mb) = jax.jit(ours.update)(state, spec.train), jax.jit(theirs.update)(state, spec.train)
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7), (a, ma), (b, mb))
-    primitives = lambda t: _primitives(jax.make_jaxpr(t.update)(state, spec.train).jaxpr)
-    assert "cond" in primitives(theirs) and "cond" not in primitives(ours)
+    conditionals = lambda t: jax.jit(t.update).lower(state, spec.train).as_text().count("stablehlo.case")
+    assert conditionals(theirs) > 0 and conditionals(ours) == 0
 
 
 class _CountingEnv:

@@ -247,7 +247,8 @@ def test_nonfinite_update_is_skipped(spec, generalist):
 def test_skip_nonfinite_is_apply_if_finite_without_a_conditional():
     """Our skip keeps optax.apply_if_finite's rule and state: over steps with NaN gradients,
     including more in a row than allowed (then the NaN step applies), params and optimizer
-    states equal optax's exactly; and its update has no `cond` (a host wait per step on a GPU)."""
+    states equal optax's exactly. (That it leaves no conditional in an update:
+    test_algorithms' test_ppo_takes_an_optimizer_and_its_default_update_has_no_cond.)"""
     inner = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(1e-2))
     ours, theirs = skip_nonfinite(inner, 2), optax.apply_if_finite(inner, 2)
     params = {"w": jnp.linspace(-1.0, 1.0, 6).reshape(3, 2), "b": jnp.zeros(2)}
@@ -265,12 +266,6 @@ def test_skip_nonfinite_is_apply_if_finite_without_a_conditional():
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert int(sa.total_notfinite) == 4 and int(sa.notfinite_count) == 0
     assert np.isnan(np.asarray(a["w"])).any()  # the step past the limit applied
-
-    def primitives(opt):
-        jaxpr = jax.make_jaxpr(opt.update)(params, opt.init(params), params)
-        return {e.primitive.name for e in jaxpr.jaxpr.eqns}
-
-    assert "cond" in primitives(theirs) and "cond" not in primitives(ours)
 
 
 def test_nonfinite_specialist_does_not_affect_others(spec, specialists):
