@@ -30,12 +30,11 @@ import jax
 import numpy as np
 import optax
 
-from bench_mjx import POLICY, ppo_config, solver_kwargs
+from bench_mjx import POLICY, ppo_config
 from gensp_jax import make_population
-from gensp_jax.tasks import FAMILIES
 from gensp_jax.train.base import skip_nonfinite
 from gensp_jax.train.ppo import collect_together, learn_together, make_ppo, split_keys
-from profile_ppo import kernel_table, median_time
+from profile_ppo import kernel_table, median_time, setting_arguments, setting_family
 
 VARIANTS = ("cond", "select", "flat")
 
@@ -48,55 +47,64 @@ def optimizer(variant: str, cfg) -> optax.GradientTransformation:
     return skip_nonfinite(optax.flatten(inner) if variant == "flat" else inner, cfg.max_consecutive_nonfinite)
 
 
-def learn_program(spec, lanes: int, n: int, cfg, variant: str, unroll: int):
-    """(fn, args) of `learn_together` for the variant, on a joint rollout from the initial state."""
-    env, fam = spec.env, spec.train
+def trainers(spec, lanes: int, n: int, cfg, variant: str):
+    """The generalist's and one specialist's PPO trainers on the variant's optimizer."""
     per_task = lanes // (2 * n)
     opt = optimizer(variant, cfg)
-    gen = make_ppo(cfg, env, POLICY, n, n * per_task, optimizer=opt)
-    spec_one = make_ppo(cfg, env, POLICY, n, per_task, specialist=True, optimizer=opt)
-    state = jax.jit(make_population(gen, spec_one).init)(jax.random.PRNGKey(0), fam)
+    return (make_ppo(cfg, spec.env, POLICY, n, n * per_task, optimizer=opt),
+            make_ppo(cfg, spec.env, POLICY, n, per_task, specialist=True, optimizer=opt))
+
+
+def initial_state(gen, one, family):
+    """The population's initial state (the same parameters and keys for every variant)."""
+    return jax.jit(make_population(gen, one).init)(jax.random.PRNGKey(0), family)
+
+
+def joint_rollout(gen, one, state, family):
+    """The initial population's joint rollout: what every program learns from (the optimizer
+    takes no part in it, so it is recorded once)."""
     g, s = state.generalist, state.specialists
-    keys_g, keys_s = split_keys(g), jax.vmap(split_keys)(s)
-    collected = jax.jit(lambda g, s, f: collect_together(gen.parts.collector, spec_one.parts.collector, g, s, f,
-                                                         keys_g[1], keys_s[:, 1]))(g, s, fam)
-    learn_g, learn_s = gen.parts.learning._replace(unroll=unroll), spec_one.parts.learning._replace(unroll=unroll)
+    play = lambda g, s, f: collect_together(gen.parts.collector, one.parts.collector, g, s, f, split_keys(g)[1],
+                                            jax.vmap(split_keys)(s)[:, 1])
+    return jax.block_until_ready(jax.jit(play)(g, s, family))
+
+
+def learn_program(gen, one, unroll: int):
+    """`learn_together` of the two trainers' learning, the minibatch scan unrolled by `unroll`:
+    fn(generalist, specialists, family, collected_gen, collected_spec) -> (both params, metrics)."""
+    learn_g, learn_s = gen.parts.learning._replace(unroll=unroll), one.parts.learning._replace(unroll=unroll)
 
     def learn(g, s, f, cg, cs):
-        (g, mg), (s, ms) = learn_together(learn_g, learn_s, g, s, f, cg, cs, keys_g, keys_s)
+        (g, mg), (s, ms) = learn_together(learn_g, learn_s, g, s, f, cg, cs, split_keys(g), jax.vmap(split_keys)(s))
         return (g.params, s.params), (mg, ms)
 
-    return learn, (g, s, fam, *collected), 2 * n * per_task * (cfg.unroll_length or env.horizon)
+    return learn
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="inverted_pendulum")
-    p.add_argument("--n-tasks", type=int, default=16)
-    p.add_argument("--lanes", type=int, default=4096)
-    p.add_argument("--horizon", type=int, default=200)
-    p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--minibatches", type=int, default=8)
-    p.add_argument("--unroll-length", type=int, default=20, help="steps per lane per update")
+    setting_arguments(p, minibatches=8, unroll_length=20)
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--unrolls", default="1,8", help="comma list of the minibatch scan's unroll factors")
     p.add_argument("--repeats", type=int, default=10)
-    p.add_argument("--solver", default="", help="I,LS: the env's MJX solver caps (default: the model's own)")
     p.add_argument("--profile", default="", help="trace each program into a directory under this one")
-    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = p.parse_args()
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
-    spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
-                              **solver_kwargs(args.env, args.solver))
+    spec, n = setting_family(args), args.n_tasks
     cfg = ppo_config(args.epochs, args.minibatches, 1000, args.unroll_length)
+    steps = 2 * n * (args.lanes // (2 * n)) * (cfg.unroll_length or spec.env.horizon)  # env steps per update
+    first_gen, first_one = trainers(spec, args.lanes, n, cfg, "select")
+    collected = joint_rollout(first_gen, first_one, initial_state(first_gen, first_one, spec.train), spec.train)
     rows, first = [], None
     print(f"{'variant':>8} {'unroll':>6} {'compile s':>9} {'ms/call':>8} {'env-steps/s':>11} {'max |dparam|':>12}"
           f" {'kernels':>8} {'busy ms':>8}", flush=True)
     for variant in args.variants.split(","):
+        gen, one = trainers(spec, args.lanes, n, cfg, variant)
+        state = initial_state(gen, one, spec.train)
+        fargs = (state.generalist, state.specialists, spec.train, *collected)
         for unroll in map(int, args.unrolls.split(",")):
-            fn, fargs, steps = learn_program(spec, args.lanes, args.n_tasks, cfg, variant, unroll)
             t0 = time.perf_counter()
-            compiled = jax.jit(fn).lower(*fargs).compile()
+            compiled = jax.jit(learn_program(gen, one, unroll)).lower(*fargs).compile()
             compile_s = time.perf_counter() - t0
             t = median_time(compiled, fargs, args.repeats)
             params = jax.block_until_ready(compiled(*fargs))[0]

@@ -242,29 +242,39 @@ def kernel_table(trace_dir: str, top: int = 20) -> dict:
             "top": [(name, us, count[name]) for name, us in per_name.most_common(top)]}
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def setting_arguments(p: argparse.ArgumentParser, minibatches: int, unroll_length: int):
+    """The PPO setting's arguments (bench_mjx's: a family, N tasks, lanes split half to the
+    generalist, half over the N specialists), with these defaults; and --out."""
     p.add_argument("--env", default="inverted_pendulum")
     p.add_argument("--n-tasks", type=int, default=16)
     p.add_argument("--lanes", type=int, default=4096)
     p.add_argument("--horizon", type=int, default=200)
     p.add_argument("--epochs", type=int, default=4)
-    p.add_argument("--minibatches", type=int, default=80,
-                   help="per update (bench_mjx's default for ours; the H100 table in RESULTS used 8)")
-    p.add_argument("--unroll-length", type=int, default=0,
+    p.add_argument("--minibatches", type=int, default=minibatches, help="per update")
+    p.add_argument("--unroll-length", type=int, default=unroll_length,
                    help="steps per lane per update (0: whole episodes); raw stays whole episodes")
+    p.add_argument("--solver", default="", help="I,LS: the env's MJX solver caps (default: the model's own)")
+    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
+
+
+def setting_family(args):
+    """The setting's `FamilySpec` from `setting_arguments`' values."""
+    return FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
+                              **solver_kwargs(args.env, args.solver))
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    setting_arguments(p, minibatches=80, unroll_length=0)  # bench_mjx's defaults for ours (RESULTS' tables: 8, 20)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
     p.add_argument("--train-to", type=float, default=0.0,
                    help="train to this generalist return, then time collect, replay, population and pop rollout again")
     p.add_argument("--train-budget", type=float, default=60.0, help="seconds of training at most")
-    p.add_argument("--solver", default="", help="I,LS: the env's MJX solver caps (default: the model's own)")
     p.add_argument("--profile", default="", help="trace one population update into this directory")
-    p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results"))
     args = p.parse_args()
     print(f"backend={jax.default_backend()} device={jax.devices()[0].device_kind} jax={jax.__version__}")
-    spec = FAMILIES[args.env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
-                              **solver_kwargs(args.env, args.solver))
+    spec = setting_family(args)
     pop, at, table = parts(spec, args.lanes, args.n_tasks, args.epochs, args.minibatches, args.unroll_length)
     only = set(filter(None, args.only.split(","))) or set(table)
     rows = []
