@@ -6,10 +6,14 @@ brax-adapter family, N tasks, `--lanes` lanes: half to the generalist, half spli
 specialists). On a GPU these steps are small kernels, so their count and any host round-trip
 set the time. Each variant is one jitted program, the median of `--repeats` calls:
 
-  cond    clip + Adam under `optax.apply_if_finite`, whose `lax.cond` is an XLA conditional
-          in each of the generalist's steps (the vmapped specialists' becomes a select)
-  select  the same rule as a `jnp.where` per leaf (`base.skip_nonfinite`, the library's default)
-  flat    select, with clip + Adam on the parameters flattened into one vector (`optax.flatten`)
+  cond     clip + Adam under `optax.apply_if_finite`, whose `lax.cond` is an XLA conditional
+           in each of the generalist's steps (the vmapped specialists' becomes a select);
+           each step is the generalist's, then the specialists' (vmapped)
+  loop     the library's optimizer (`base.make_optimizer`: the same rule as a `jnp.where` per
+           leaf, `base.skip_nonfinite`), steps as in cond
+  stacked  loop's optimizer, each step one batch of both populations (`ppo.Stacked`: the
+           generalist's minibatch in N shards beside the N specialists'; `make_ppo(stack=True)`)
+  flat     loop, with clip + Adam on the parameters flattened into one vector (`optax.flatten`)
 
 each with the minibatch scan unrolled by every factor in `--unrolls`. All variants start from
 the same parameters and rollout; the table gives the largest parameter difference to the first.
@@ -36,23 +40,27 @@ from gensp_jax.train.base import skip_nonfinite
 from gensp_jax.train.ppo import collect_together, learn_together, make_ppo, split_keys
 from profile_ppo import kernel_table, median_time, setting_arguments, setting_family
 
-VARIANTS = ("cond", "select", "flat")
+VARIANTS = ("cond", "loop", "stacked", "flat")
 
 
-def optimizer(variant: str, cfg) -> optax.GradientTransformation:
-    """`base.make_optimizer`'s clip + constant-rate Adam with the variant's non-finite skip."""
+def optimizer(variant: str, cfg) -> optax.GradientTransformation | None:
+    """The variant's optimizer: None (`base.make_optimizer`'s, the setting's clip + constant-rate
+    Adam), or that chain under another non-finite skip (cond) or flattened (flat)."""
+    if variant in ("loop", "stacked"):
+        return None
     inner = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
     if variant == "cond":
         return optax.apply_if_finite(inner, cfg.max_consecutive_nonfinite)
-    return skip_nonfinite(optax.flatten(inner) if variant == "flat" else inner, cfg.max_consecutive_nonfinite)
+    return skip_nonfinite(optax.flatten(inner), cfg.max_consecutive_nonfinite)
 
 
 def trainers(spec, lanes: int, n: int, cfg, variant: str):
-    """The generalist's and one specialist's PPO trainers on the variant's optimizer."""
+    """The generalist's and one specialist's PPO trainers on the variant's optimizer, the
+    populations' steps stacked in one batch (stacked) or not."""
     per_task = lanes // (2 * n)
-    opt = optimizer(variant, cfg)
-    return (make_ppo(cfg, spec.env, POLICY, n, n * per_task, optimizer=opt),
-            make_ppo(cfg, spec.env, POLICY, n, per_task, specialist=True, optimizer=opt))
+    opt, stack = optimizer(variant, cfg), variant == "stacked"
+    return (make_ppo(cfg, spec.env, POLICY, n, n * per_task, optimizer=opt, stack=stack),
+            make_ppo(cfg, spec.env, POLICY, n, per_task, specialist=True, optimizer=opt, stack=stack))
 
 
 def initial_state(gen, one, family):
@@ -93,7 +101,7 @@ def main():
     spec, n = setting_family(args), args.n_tasks
     cfg = ppo_config(args.epochs, args.minibatches, 1000, args.unroll_length)
     steps = 2 * n * (args.lanes // (2 * n)) * (cfg.unroll_length or spec.env.horizon)  # env steps per update
-    first_gen, first_one = trainers(spec, args.lanes, n, cfg, "select")
+    first_gen, first_one = trainers(spec, args.lanes, n, cfg, "loop")
     collected = joint_rollout(first_gen, first_one, initial_state(first_gen, first_one, spec.train), spec.train)
     rows, first = [], None
     print(f"{'variant':>8} {'unroll':>6} {'compile s':>9} {'ms/call':>8} {'env-steps/s':>11} {'max |dparam|':>12}"

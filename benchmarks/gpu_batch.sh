@@ -9,7 +9,8 @@
 # profile_trained_capped (mjx_ppo / profile_trained with the MJX solver capped at 2 iterations of
 # 5 line-search steps, for raw, ours and brax alike), learn (bench_learn.py: the learning's optimizer
 # and loop variants, capped solver, with a kernel profile of each; then two of them with CUDA graphs
-# over while loops, and one with the minibatch loop unrolled); output under $OUT.
+# over while loops, and one with the minibatch loop unrolled), mjx_ppo_stacked (mjx_ppo_capped's
+# raw and ours rows with ours' minibatch steps stacked, make_ppo(stack=True)); output under $OUT.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -39,14 +40,17 @@ for part in "$@"; do
     mjx_ppo_capped) timeout 360 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --solver 2,5 --out "$OUT/capped" ;;
+    mjx_ppo_stacked) timeout 200 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
+        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
+        --time-budget 40 --skip brax --solver 2,5 --ours-stack on --out "$OUT/stacked" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
         --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
     learn) timeout 240 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --unrolls 1 \
-        --profile /tmp/learn_trace --out "$OUT/learn"
+        --variants loop,stacked,cond,flat --profile /tmp/learn_trace --out "$OUT/learn"
       XLA_FLAGS="$WHILE_GRAPHS" timeout 120 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 \
-        --variants select,flat --unrolls 1 --out "$OUT/learn_graphs"
-      timeout 90 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --variants select \
+        --variants loop,stacked --unrolls 1 --out "$OUT/learn_graphs"
+      timeout 90 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --variants stacked \
         --unrolls 8 --out "$OUT/learn_unroll" ;;
     profile) timeout 150 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --profile /tmp/ppo_trace \
         --out "$OUT" ;;

@@ -21,7 +21,7 @@ import optax
 from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
-from gensp_jax.policies.networks import PolicyConfig, head_penalty
+from gensp_jax.policies.networks import PolicyConfig, crop_to, fits_into, head_penalty, pad_into
 from gensp_jax.sharding import is_unsharded, no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, nonfinite_flag
@@ -179,12 +179,14 @@ def normalize_advantages(adv, lane_task, n_tasks: int, mode: str, valid=None):
     return (adv - (onehot @ mean)[None]) / (onehot @ std)[None]
 
 
-def ppo_loss(dist, apply, params, batch, cfg: PPOConfig):
+def ppo_loss(dist, apply, params, batch, cfg: PPOConfig, count=None):
     """Clipped surrogate + value loss - entropy bonus on a minibatch dict of flat arrays:
     obs `[B, obs_dim]`, task_id, descriptor, action, log_prob, advantage, target `[B]` (the
     value target in the critic's units: normalized when `normalize_value`). Optional: `valid [B]`
     weights samples (0 after an episode terminated), `act_mask [B, act_dim]` keeps padded action
-    dimensions out of the log-probabilities and the entropy."""
+    dimensions out of the log-probabilities and the entropy. Means are over the valid samples;
+    `count []` (default: their number) is the divisor in their place, so that the losses of a
+    minibatch's shards add up to the minibatch's (`learn_together`)."""
     out, value = apply(params, batch["obs"], batch["task_id"], batch["descriptor"], batch.get("time"))
     log_std = params.get("log_std")
     act_mask = batch.get("act_mask")
@@ -192,7 +194,8 @@ def ppo_loss(dist, apply, params, batch, cfg: PPOConfig):
     ratio = jnp.exp(logp - batch["log_prob"])
     adv = batch["advantage"]
     valid = batch.get("valid", jnp.ones_like(adv))
-    mean = lambda x: jnp.sum(x * valid) / jnp.maximum(jnp.sum(valid), 1.0)
+    count = jnp.sum(valid) if count is None else count
+    mean = lambda x: jnp.sum(x * valid) / jnp.maximum(count, 1.0)
     surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv)
     policy_loss = -mean(surrogate)
     value_loss = 0.5 * mean((value - batch["target"]) ** 2)
@@ -523,7 +526,7 @@ def lane_act_mask(family: TaskFamily, tasks):
 
 def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episodes: int,
              specialist: bool = False, bc=None, shard_lanes=no_sharding,
-             optimizer: optax.GradientTransformation | None = None) -> Trainer:
+             optimizer: optax.GradientTransformation | None = None, stack: bool = False) -> Trainer:
     """PPO `Trainer` over `episodes` lanes per update. `bc(apply, dist) -> bc.BCTerm` adds the
     behavior-cloning loss for BC+RL. Each of the `episodes` lanes plays `cfg.unroll_length`
     steps per update (0: a whole episode). Metrics per update: loss, mean_return (the mean of
@@ -533,11 +536,14 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
     device mesh (default: none).
     optimizer: an optax transformation in place of `make_optimizer`'s from `cfg`; its state is
     an `optax.ApplyIfFiniteState` (`skip_nonfinite(...)` or `optax.apply_if_finite(...)`), which
-    the `nonfinite` metric reads."""
+    the `nonfinite` metric reads.
+    stack: whether a population of this generalist steps both populations' minibatches as one
+    batch (`Learning.stack`)."""
     init_net, apply, dist = make_networks(policy, env, n_tasks, specialist, cfg)
     bc = None if bc is None else bc(apply, dist)
     steps_per_update = cfg.epochs * cfg.minibatches
-    if optimizer is None:
+    default_optimizer = optimizer is None
+    if default_optimizer:
         optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction, cfg.updates * steps_per_update,
                                    cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
     if cfg.unroll_length < 0 or (cfg.unroll_length and env.horizon % cfg.unroll_length):
@@ -561,9 +567,9 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         return TrainState(params=params, opt_state=optimizer.init(params), key=key_train,
                           step=jnp.zeros((), jnp.int32), aux=aux, rollout=rollout)
 
-    def minibatch_loss(params, batch, family, alpha, key):
-        rl, stats = ppo_loss(dist, apply, params, batch, cfg)
-        loss = alpha * rl + policy.head_penalty * head_penalty(params["actor"])
+    def minibatch_loss(params, batch, family, alpha, key, count=None, penalty_scale=1.0):
+        rl, stats = ppo_loss(dist, apply, params, batch, cfg, count)
+        loss = alpha * rl + penalty_scale * policy.head_penalty * head_penalty(params["actor"])
         if bc is not None:
             bc_loss = bc.loss(params, family, key)
             stats = {**stats, "bc_loss": bc_loss}
@@ -623,7 +629,13 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
                             rollout=collected.carry)
         return new, metrics
 
-    learning = Learning(cfg.epochs, cfg.minibatches, prepare, epoch_batches, minibatch, finish)
+    # Trainers with equal `stack_key`s can step their populations as one stacked batch (`learn_together`):
+    # only on the default optimizer, whose state mirrors the params' tree (so it pads as they do).
+    stackable = default_optimizer and bc is None and policy.embeds_specialist()
+    stack_key = (cfg, policy, env.obs_dim, env.act_dim) if stackable else None
+    learning = Learning(cfg.epochs, cfg.minibatches, prepare, epoch_batches, minibatch, finish,
+                        loss=minibatch_loss, optimizer=optimizer,
+                        stack_key=stack_key, stack=stack)
 
     def update(state: TrainState, family: TaskFamily):
         keys = split_keys(state)
@@ -660,7 +672,17 @@ class Learning(NamedTuple):
     [M, 2])`; per minibatch `minibatch((params, opt_state), batch, key, family, alpha) ->
     ((params, opt_state), stats)`; `finish(state, collected, inputs, keys, params, opt_state,
     stats [E, M]) -> (state, metrics)`. `learn` runs them for one population; `learn_together`
-    runs two trainers' minibatch steps in one loop. `unroll`: the minibatch scan's (`lax.scan`)."""
+    runs two trainers' minibatch steps in one loop. `unroll`: the minibatch scan's (`lax.scan`).
+    `loss(params, batch, family, alpha, key, count=None, penalty_scale=1.0) -> (loss, stats)`:
+    the minibatch loss that `minibatch` differentiates (`ppo_loss`'s `count`; `penalty_scale`
+    weighs the head penalty) and `optimizer` the transformation it steps with, for
+    `learn_together`'s stacked steps. `stack_key`: hashable; a generalist's and a specialist's
+    learning with equal keys (same config, policy and spaces; the default optimizer; no BC term;
+    a policy whose specialist embeds in the generalist's params, `PolicyConfig.embeds_specialist`)
+    can step both populations as one batch; None: never. `stack`: whether they do (the generalist's
+    `Learning` decides). Off by default: on the CPU the stacked batch's extra arithmetic costs
+    more than the kernels it saves, and on a GPU, where it is meant to save kernel launches, it
+    is not measured yet (benchmarks/RESULTS.md, `bench_learn.py`)."""
 
     epochs: int
     minibatches: int
@@ -669,6 +691,10 @@ class Learning(NamedTuple):
     minibatch: Callable
     finish: Callable
     unroll: int = 1
+    loss: Callable | None = None
+    optimizer: Any = None
+    stack_key: Any = None
+    stack: bool = False
 
     def learn(self, state: TrainState, family: TaskFamily, collected: Rollout, keys):
         """The update after the rollout: `collected` = `collector.collect`'s, `keys` =
@@ -696,6 +722,11 @@ def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_st
     in_g = gen.prepare(gen_state, family, collected_gen, keys_gen)
     in_s = jax.vmap(spec.prepare)(spec_state, singles, collected_spec, keys_spec)
     lead = lambda tree, axis: jax.tree.map(lambda x: jnp.moveaxis(x, axis, 0), tree)
+    stacked = Stacked.of(gen, spec, gen_state, spec_state, in_g, in_s, family.n_tasks)
+    if stacked is not None:
+        ((params_g, opt_g), (params_s, opt_s)), (stats_g, stats_s) = stacked.learn(in_g, in_s)
+        return (gen.finish(gen_state, collected_gen, in_g, keys_gen, params_g, opt_g, stats_g),
+                jax.vmap(spec.finish)(spec_state, collected_spec, in_s, keys_spec, params_s, opt_s, stats_s))
     step_spec = jax.vmap(spec.minibatch)
 
     def epoch(carry, keys):
@@ -714,6 +745,93 @@ def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_st
         epoch, init, (in_g.epoch_keys, lead(in_s.epoch_keys, 1)))
     return (gen.finish(gen_state, collected_gen, in_g, keys_gen, params_g, opt_g, stats_g),
             jax.vmap(spec.finish)(spec_state, collected_spec, in_s, keys_spec, params_s, opt_s, lead(stats_s, 2)))
+
+
+@dataclasses.dataclass(frozen=True)
+class Stacked:
+    """`learn_together`'s minibatch steps with both populations as one stacked batch of 2N
+    members, so that each step is one set of batched kernels instead of two: the generalist
+    split into N shards of a specialist's minibatch size (its params broadcast, its gradient
+    their sum, each shard's loss divided by the whole minibatch's sample count) and the N
+    specialists, whose params are zero-padded into the generalist's shapes. The padded
+    entries meet zero inputs (a zero context encoder gives z = 0), so the generalist's net
+    computes the specialist's function with it and their gradients are exactly 0; the
+    optimizer (vmapped over the generalist and the N specialists) keeps them at 0 (Adam's
+    update of a zero gradient from zero moments is 0), and they are cropped off after the
+    loop. The arithmetic is the separate steps' up to float32 reassociation.
+
+    `of` gives None where that is not wanted (`Learning.stack`) or does not apply: different
+    `stack_key`s, or a generalist's minibatch that is not N times a specialist's."""
+
+    gen: Learning
+    spec: Learning
+    n: int
+    spec_b: int            # samples in a specialist's minibatch
+    spec_params: Any       # the specialists' params and optimizer state, for their shapes
+    spec_opt: Any
+    gen_params: Any
+    gen_opt: Any
+
+    @classmethod
+    def of(cls, gen: Learning, spec: Learning, gen_state: TrainState, spec_state: TrainState,
+           in_g: "LearnInputs", in_s: "LearnInputs", n: int):
+        """The stacked steps of `gen` and `spec` (`learn_together`'s arguments, `prepare`d), or None."""
+        if not gen.stack or gen.stack_key is None or gen.stack_key != spec.stack_key or (gen.epochs, gen.minibatches) != (
+                spec.epochs, spec.minibatches):
+            return None
+        spec_b = jax.tree.leaves(in_s.data)[0].shape[1] // spec.minibatches
+        if jax.tree.leaves(in_g.data)[0].shape[0] // gen.minibatches != n * spec_b:
+            return None
+        if not (fits_into(spec_state.params, gen_state.params, 1) and fits_into(spec_state.opt_state, gen_state.opt_state, 1)):
+            return None
+        return cls(gen, spec, n, spec_b, spec_state.params, spec_state.opt_state, gen_state.params, gen_state.opt_state)
+
+    def learn(self, in_g: "LearnInputs", in_s: "LearnInputs"):
+        """Both populations' `epochs` x `minibatches` steps -> (((gen params, opt state), (the
+        specialists' `[N]`)), (gen stats `[E, M]`, the specialists' `[N, E, M]`))."""
+        gen, n, spec_b = self.gen, self.n, self.spec_b
+        stack = lambda g, s: jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), g, pad_into(s, g, 1))
+        init = (stack(self.gen_params, self.spec_params), stack(self.gen_opt, self.spec_opt))
+        alpha = jnp.concatenate([jnp.broadcast_to(in_g.alpha, (n,)), in_s.alpha])
+
+        def epoch(carry, keys):
+            batches_g, _ = gen.epoch_batches(in_g, keys[0])                         # [M, n * b, ...]
+            batches_s, _ = jax.vmap(self.spec.epoch_batches)(in_s, keys[1])          # [N, M, b, ...]
+            members = jax.tree.map(lambda g, s: jnp.concatenate(
+                [g.reshape((g.shape[0], n, spec_b) + g.shape[2:]), jnp.moveaxis(s, 0, 1)], axis=1), batches_g, batches_s)
+            return jax.lax.scan(lambda c, b: self.step(c, b, alpha), carry, members, unroll=gen.unroll)
+
+        (params, opt), (stats_g, stats_s) = jax.lax.scan(
+            epoch, init, (in_g.epoch_keys, jnp.moveaxis(in_s.epoch_keys, 1, 0)))
+        first = lambda tree: jax.tree.map(lambda x: x[0], tree)
+        rest = lambda tree, like: crop_to(jax.tree.map(lambda x: x[1:], tree), like, 1)
+        stats_s = jax.tree.map(lambda x: jnp.moveaxis(x, 2, 0), stats_s)
+        return (((first(params), first(opt)), (rest(params, self.spec_params), rest(opt, self.spec_opt))),
+                (stats_g, stats_s))
+
+    def step(self, carry, batch, alpha):
+        """One minibatch step of both populations: `carry` = (params, opt state) stacked `[1 + N]`
+        (the generalist first), `batch` leaves `[2N, b, ...]` (its N shards, then the N
+        specialists'), `alpha [2N]`."""
+        gen, n = self.gen, self.n
+        params, opt_state = carry
+        own = batch["valid"].sum(-1)
+        count = jnp.concatenate([jnp.broadcast_to(own[:n].sum(), (n,)), own[n:]])
+        scale = jnp.concatenate([jnp.full((n,), 1.0 / n), jnp.ones((n,))])  # the head penalty once per population
+        members = lambda p: jax.tree.map(lambda x: jnp.concatenate([jnp.broadcast_to(x[:1], (n,) + x.shape[1:]), x[1:]]), p)
+
+        def total(p):
+            loss, stats = jax.vmap(gen.loss, in_axes=(0, 0, None, 0, None, 0, 0))(members(p), batch, None, alpha, None,
+                                                                                  count, scale)
+            return loss.sum(), {**stats, "loss": loss}
+
+        (_, stats), grads = jax.value_and_grad(total, has_aux=True)(params)
+        updates, opt_state = jax.vmap(gen.optimizer.update)(grads, opt_state, params)
+        params = optax.apply_updates(params, updates)
+        norms, flags = jax.vmap(optax.tree.norm)(grads), jax.vmap(nonfinite_flag)(opt_state)
+        stats_g = {**{k: v[:n].sum() for k, v in stats.items()}, "grad_norm": norms[0], "nonfinite": flags[0]}
+        stats_s = {**{k: v[n:] for k, v in stats.items()}, "grad_norm": norms[1:], "nonfinite": flags[1:]}
+        return (params, opt_state), (stats_g, stats_s)
 
 
 class PPOParts(NamedTuple):
