@@ -171,9 +171,10 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     """The generalist's and the specialists' lanes are played in one rollout, one env.step per
     time step for both (`collect_together`), and their minibatch steps run in one loop
     (`learn_together`; with `stack=True` as one stacked batch, see the next test); the result is
-    the two separate updates' to float32 reassociation (~1e-7 relative measured: XLA batches
-    their policy, env and gradient arithmetic differently). With segments of episodes, over an
-    episode's two segments and the next one's first (restart included)."""
+    the two separate updates': the generalist bitwise, the vmapped specialists to float32
+    reassociation (~1e-7 relative measured: XLA batches their policy and env arithmetic
+    differently). With segments of episodes, over an episode's two segments and the next one's
+    first (restart included)."""
     spec = scalar_linear(n_tasks=3, horizon=6)
     env = _CountingEnv(spec.env)
     cfg = PPOConfig(updates=3, epochs=2, minibatches=2, unroll_length=unroll_length)
@@ -189,7 +190,9 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     a = b = state
     for _ in range(1 if unroll_length == 0 else 3):
         (a, ma), (b, mb) = run_together(a, fam), run_apart(b, fam)
-        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7), (a, ma), (b, mb))
+        jax.tree.map(np.testing.assert_array_equal, (a.generalist, ma["generalist"]), (b.generalist, mb["generalist"]))
+        jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-7),
+                     (a.specialists, ma["specialists"]), (b.specialists, mb["specialists"]))
     epoch_loops = lambda t: sum(e.primitive.name == "scan" and e.params["length"] == cfg.epochs
                                 for e in jax.make_jaxpr(t.update)(state, fam).jaxpr.eqns)
     assert (epoch_loops(together), epoch_loops(apart)) == (1, 2)  # (the horizon is 6, no other loop of 2)
@@ -248,6 +251,7 @@ def test_stacked_minibatch_steps_are_both_populations_steps():
     assert gen.parts.learning.stack_key == one.parts.learning.stack_key is not None
     args = (g, s, fam, *collected)
     stacked, apart = jax.jit(learn(True))(*args), jax.jit(learn(False))(*args)
+    # Measured: 1.2e-7 largest absolute difference (one float32 ulp at 1), 4e-6 relative on small entries.
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), stacked, apart)
     assert stacked[1][0].params["actor"]["params"].keys() == s.params["actor"]["params"].keys()  # cropped back
     dots = lambda fn, args: _dots_in_minibatch_loop(fn, args, cfg.minibatches)

@@ -724,7 +724,7 @@ def learn_together(gen: Learning, spec: Learning, gen_state: TrainState, spec_st
     lead = lambda tree, axis: jax.tree.map(lambda x: jnp.moveaxis(x, axis, 0), tree)
     stacked = Stacked.of(gen, spec, gen_state, spec_state, in_g, in_s, family.n_tasks)
     if stacked is not None:
-        ((params_g, opt_g), (params_s, opt_s)), (stats_g, stats_s) = stacked.learn(in_g, in_s)
+        ((params_g, opt_g), (params_s, opt_s)), (stats_g, stats_s) = stacked.learn(gen_state, spec_state, in_g, in_s)
         return (gen.finish(gen_state, collected_gen, in_g, keys_gen, params_g, opt_g, stats_g),
                 jax.vmap(spec.finish)(spec_state, collected_spec, in_s, keys_spec, params_s, opt_s, stats_s))
     step_spec = jax.vmap(spec.minibatch)
@@ -766,32 +766,27 @@ class Stacked:
     gen: Learning
     spec: Learning
     n: int
-    spec_b: int            # samples in a specialist's minibatch
-    spec_params: Any       # the specialists' params and optimizer state, for their shapes
-    spec_opt: Any
-    gen_params: Any
-    gen_opt: Any
+    spec_b: int  # samples in a specialist's minibatch
 
     @classmethod
     def of(cls, gen: Learning, spec: Learning, gen_state: TrainState, spec_state: TrainState,
            in_g: "LearnInputs", in_s: "LearnInputs", n: int):
         """The stacked steps of `gen` and `spec` (`learn_together`'s arguments, `prepare`d), or None."""
-        if not gen.stack or gen.stack_key is None or gen.stack_key != spec.stack_key or (gen.epochs, gen.minibatches) != (
-                spec.epochs, spec.minibatches):
+        if not gen.stack or gen.stack_key is None or gen.stack_key != spec.stack_key:  # (the key holds the loop sizes)
             return None
         spec_b = jax.tree.leaves(in_s.data)[0].shape[1] // spec.minibatches
         if jax.tree.leaves(in_g.data)[0].shape[0] // gen.minibatches != n * spec_b:
             return None
         if not (fits_into(spec_state.params, gen_state.params, 1) and fits_into(spec_state.opt_state, gen_state.opt_state, 1)):
             return None
-        return cls(gen, spec, n, spec_b, spec_state.params, spec_state.opt_state, gen_state.params, gen_state.opt_state)
+        return cls(gen, spec, n, spec_b)
 
-    def learn(self, in_g: "LearnInputs", in_s: "LearnInputs"):
+    def learn(self, gen_state: TrainState, spec_state: TrainState, in_g: "LearnInputs", in_s: "LearnInputs"):
         """Both populations' `epochs` x `minibatches` steps -> (((gen params, opt state), (the
         specialists' `[N]`)), (gen stats `[E, M]`, the specialists' `[N, E, M]`))."""
         gen, n, spec_b = self.gen, self.n, self.spec_b
         stack = lambda g, s: jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), g, pad_into(s, g, 1))
-        init = (stack(self.gen_params, self.spec_params), stack(self.gen_opt, self.spec_opt))
+        init = (stack(gen_state.params, spec_state.params), stack(gen_state.opt_state, spec_state.opt_state))
         alpha = jnp.concatenate([jnp.broadcast_to(in_g.alpha, (n,)), in_s.alpha])
 
         def epoch(carry, keys):
@@ -806,7 +801,7 @@ class Stacked:
         first = lambda tree: jax.tree.map(lambda x: x[0], tree)
         rest = lambda tree, like: crop_to(jax.tree.map(lambda x: x[1:], tree), like, 1)
         stats_s = jax.tree.map(lambda x: jnp.moveaxis(x, 2, 0), stats_s)
-        return (((first(params), first(opt)), (rest(params, self.spec_params), rest(opt, self.spec_opt))),
+        return (((first(params), first(opt)), (rest(params, spec_state.params), rest(opt, spec_state.opt_state))),
                 (stats_g, stats_s))
 
     def step(self, carry, batch, alpha):
