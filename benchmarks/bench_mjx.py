@@ -124,7 +124,7 @@ def ours(args, spec) -> dict:
     cfg = ppo_config(args.epochs, ours_minibatches(args), args.ppo_updates * 1000, ours_unroll(args))
     pop = make_population(make_ppo(cfg, env, POLICY, n, n * per_task, stack=args.ours_stack == "on"),
                           make_ppo(cfg, env, POLICY, n, per_task, specialist=True))
-    state = jax.jit(pop.init)(jax.random.PRNGKey(0), fam)
+    state = jax.jit(pop.init)(jax.random.PRNGKey(args.seed), fam)
     t0 = time.perf_counter()
     chunk = jax.jit(make_chunk(pop, args.ppo_updates), donate_argnums=0).lower(state, fam).compile()
     compile_s = time.perf_counter() - t0
@@ -182,7 +182,7 @@ def brax_ppo(args, name: str, horizon: int) -> dict:
     ppo.train(environment=env, num_timesteps=args.brax_timesteps, episode_length=horizon, num_envs=lanes,
               batch_size=lanes // args.minibatches, num_minibatches=args.minibatches, unroll_length=args.unroll,
               num_updates_per_batch=args.epochs, learning_rate=3e-4, discounting=0.99, normalize_observations=True,
-              num_evals=args.brax_evals, num_eval_envs=128, seed=0, progress_fn=progress)
+              num_evals=args.brax_evals, num_eval_envs=128, seed=args.seed, progress_fn=progress)
     total = time.perf_counter() - t0
     (s0, t_first, _), (s1, t_last, _) = marks[0], marks[-1]
     # Steady state: the median rate between consecutive progress calls. The first intervals also
@@ -226,6 +226,7 @@ def main():
     p.add_argument("--ours-stack", choices=("on", "off"), default="off",
                    help="ours' minibatch steps of both populations as one batch (make_ppo's stack)")
     p.add_argument("--threshold", type=float, default=150.0)
+    p.add_argument("--seed", type=int, default=0, help="the PRNG seed of ours' and brax's training")
     p.add_argument("--time-budget", type=float, default=90.0, help="seconds of our training for the threshold")
     p.add_argument("--brax-timesteps", type=int, default=5_000_000)
     p.add_argument("--brax-evals", type=int, default=10)
@@ -249,7 +250,7 @@ def main():
         write("raw", {"rows": rows}, args.out)
     rows = []
     ppo_payload = lambda rows: {"ppo_env": args.ppo_env, "horizon": args.horizon, "threshold": args.threshold,
-                                "solver": solver_kwargs(args.ppo_env, args.solver), "rows": rows}
+                                "seed": args.seed, "solver": solver_kwargs(args.ppo_env, args.solver), "rows": rows}
     if "ours" not in skip:
         spec = FAMILIES[args.ppo_env](n_tasks=args.n_tasks, horizon=args.horizon, gamma=1.0,
                                       **solver_kwargs(args.ppo_env, args.solver))

@@ -10,12 +10,16 @@
 # 5 line-search steps, for raw, ours and brax alike), learn (bench_learn.py: the learning's optimizer
 # and loop variants, capped solver, with a kernel profile of each), learn_graphs (loop and stacked
 # with CUDA graphs over while loops, and stacked with the minibatch loop unrolled), mjx_ppo_stacked
-# (mjx_ppo_capped's raw and ours rows with ours' minibatch steps stacked, make_ppo(stack=True));
-# output under $OUT. `mjx_ppo_stacked learn` fit one call (at most 200 + 240 s).
+# (mjx_ppo_capped's rows, raw, ours and brax, with ours' minibatch steps stacked,
+# make_ppo(stack=True); then ours unstacked in the same call), mjx_ppo_u40 (ours stacked and
+# brax playing 40 steps per lane per update in 8 minibatches: half the gradient steps per env
+# step); output under $OUT. `mjx_ppo_stacked` and `mjx_ppo_u40 learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
+CAPPED="--families inverted_pendulum --lanes 4096 --steps 200 --ppo-env inverted_pendulum --n-tasks 16
+  --ppo-lanes 4096 --horizon 200 --threshold 150 --solver 2,5 --brax-timesteps 5000000 --brax-evals 10"
 WHILE_GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 for part in "$@"; do
   echo "=== $part ($(date +%T))"
@@ -38,12 +42,13 @@ for part in "$@"; do
         --profile /tmp/ppo_trace_segments --out "$OUT/profile_segments" ;;
     mjx_raw_ip) timeout 120 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --skip ours,brax --out "$OUT/default_solver" ;;
-    mjx_ppo_capped) timeout 360 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
-        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
-        --time-budget 90 --brax-timesteps 5000000 --brax-evals 10 --solver 2,5 --out "$OUT/capped" ;;
-    mjx_ppo_stacked) timeout 200 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
-        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
-        --time-budget 40 --skip brax --solver 2,5 --ours-stack on --out "$OUT/stacked" ;;
+    mjx_ppo_capped) timeout 360 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 90 --out "$OUT/capped" ;;
+    mjx_ppo_stacked) timeout 250 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 40 --ours-stack on \
+        --out "$OUT/capped_stacked"
+      timeout 110 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 30 --skip raw,brax --ours-stack off \
+        --out "$OUT/capped_loop" ;;
+    mjx_ppo_u40) timeout 200 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 40 --unroll 40 --ours-stack on \
+        --skip raw --out "$OUT/u40_stacked" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
         --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
