@@ -92,27 +92,25 @@ def test_cap_evicts_the_least_recently_used_and_keeps_the_new_entry(tmp_path):
     """`max_bytes`: after a store, the oldest-used entries go until the rest fit; a hit is a use."""
     d = str(tmp_path)
     programs = [(fresh_state(), XS[:k]) for k in (1, 2, 3, 4)]  # four scan lengths: four entries
+    base = lambda args: os.path.join(d, ProgramCache(d, {}).key("step", args))
 
     def store(args, when):
         program = ProgramCache(d, {}, max_bytes=cap).compile("step", step, args)
-        os.utime(os.path.join(d, ProgramCache(d, {}).key("step", args) + ".bin"), (when, when))
+        os.utime(base(args) + ".bin", (when, when))
         return program.status
 
-    def entry_size(args):
-        base = os.path.join(d, ProgramCache(d, {}).key("step", args))
-        return os.path.getsize(base + ".bin") + os.path.getsize(base + ".tree")
+    def kept():
+        stored = {os.path.basename(p)[:-4] for p in glob.glob(os.path.join(d, "*.bin"))}
+        return [i for i, a in enumerate(programs) if os.path.basename(base(a)) in stored]
 
     cap = None
     assert [store(a, when) for a, when in zip(programs[:3], (100, 200, 300))] == ["miss"] * 3
-    sizes = [entry_size(a) for a in programs[:3]]
+    sizes = [os.path.getsize(base(a) + ".bin") + os.path.getsize(base(a) + ".tree") for a in programs[:3]]
     cap = sizes[1] + sizes[2] + max(sizes) // 2  # room for two entries of these, not three
     assert store(programs[0], 400) == "hit"  # the oldest entry used again: now the newest
     assert store(programs[3], 500) == "miss"  # stored, then the least recently used evicted
-    left = {ProgramCache(d, {}).key("step", a): i for i, a in enumerate(programs)}
-    kept = sorted(left[os.path.basename(p)[:-4]] for p in glob.glob(os.path.join(d, "*.bin")))
-    assert kept == [0, 3] and len(glob.glob(os.path.join(d, "*.tree"))) == 2
+    assert kept() == [0, 3] and len(glob.glob(os.path.join(d, "*.tree"))) == 2
     # An entry larger than the cap alone still stays: the run that stored it uses it.
     cap = 1
     assert store(programs[1], 600) == "miss"
-    assert [os.path.basename(p)[:-4] for p in glob.glob(os.path.join(d, "*.bin"))] == [
-        ProgramCache(d, {}).key("step", programs[1])]
+    assert kept() == [1]
