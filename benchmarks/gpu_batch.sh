@@ -11,9 +11,10 @@
 # and loop variants, capped solver, with a kernel profile of each), learn_graphs (loop and stacked
 # with CUDA graphs over while loops, and stacked with the minibatch loop unrolled), mjx_ppo_stacked
 # (mjx_ppo_capped's rows, raw, ours and brax, with ours' minibatch steps stacked,
-# make_ppo(stack=True); then ours unstacked in the same call), mjx_ppo_u40 (ours stacked and
+# make_ppo(stack=True)), mjx_ppo_loop (ours unstacked, as in mjx_ppo_capped), mjx_ppo_u40 (ours stacked and
 # brax playing 40 steps per lane per update in 8 minibatches: half the gradient steps per env
-# step), mjx_ppo_32k (raw, ours stacked and brax as mjx_ppo_stacked at 32768 lanes); output under $OUT. `mjx_ppo_stacked` and `mjx_ppo_u40 learn` fit one call each.
+# step), mjx_ppo_32k (raw, ours stacked and brax as mjx_ppo_stacked at 32768 lanes); output
+# under $OUT. `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -44,8 +45,8 @@ for part in "$@"; do
         --skip ours,brax --out "$OUT/default_solver" ;;
     mjx_ppo_capped) timeout 360 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 90 --out "$OUT/capped" ;;
     mjx_ppo_stacked) timeout 250 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 40 --ours-stack on \
-        --out "$OUT/capped_stacked"
-      timeout 110 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 30 --skip raw,brax --ours-stack off \
+        --out "$OUT/capped_stacked" ;;
+    mjx_ppo_loop) timeout 110 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 30 --skip raw,brax --ours-stack off \
         --out "$OUT/capped_loop" ;;
     mjx_ppo_u40) timeout 200 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 40 --unroll 40 --ours-stack on \
         --skip raw --out "$OUT/u40_stacked" ;;
