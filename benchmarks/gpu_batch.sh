@@ -13,7 +13,7 @@
 # (mjx_ppo_capped's rows, raw, ours and brax, with ours' minibatch steps stacked,
 # make_ppo(stack=True)), mjx_ppo_loop (ours unstacked, as in mjx_ppo_capped), mjx_ppo_u40 (ours stacked and
 # brax playing 40 steps per lane per update in 8 minibatches: half the gradient steps per env
-# step), mjx_ppo_32k (raw, ours stacked and brax as mjx_ppo_stacked at 32768 lanes); output
+# step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's); output
 # under $OUT. `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
@@ -50,9 +50,8 @@ for part in "$@"; do
         --out "$OUT/capped_loop" ;;
     mjx_ppo_u40) timeout 200 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 40 --unroll 40 --ours-stack on \
         --skip raw --out "$OUT/u40_stacked" ;;
-    mjx_ppo_32k) timeout 300 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 32768 --steps 200 \
-        --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 32768 --horizon 200 --threshold 150 --solver 2,5 \
-        --brax-timesteps 30000000 --brax-evals 10 --time-budget 40 --ours-stack on --out "$OUT/capped_32k" ;;
+    mjx_ppo_32k) timeout 300 python3 benchmarks/bench_mjx.py $CAPPED --lanes 32768 --ppo-lanes 32768 \
+        --brax-timesteps 30000000 --time-budget 40 --ours-stack on --out "$OUT/capped_32k" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
         --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
