@@ -176,7 +176,7 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     the two separate updates': the generalist bitwise, the vmapped specialists to float32
     reassociation (~1e-7 relative measured: XLA batches their policy and env arithmetic
     differently). With segments of episodes, over an episode's two segments and the next one's
-    first (restart included)."""
+    first (restart included), each population's restart behind its own `cond`."""
     spec = scalar_linear(n_tasks=3, horizon=6)
     env = _CountingEnv(spec.env)
     cfg = PPOConfig(updates=3, epochs=2, minibatches=2, unroll_length=unroll_length)
@@ -200,6 +200,10 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     epoch_loops = lambda t: sum(e.primitive.name == "scan" and e.params["length"] == cfg.epochs
                                 for e in jax.make_jaxpr(t.update)(state, fam).jaxpr.eqns)
     assert (epoch_loops(together), epoch_loops(apart)) == (1, 2)  # (the horizon is 6, no other loop of 2)
+    # Segments: each population's restart of its ended episodes behind its own cond; the
+    # specialists' is not vmapped into a select, which would reset their lanes every update.
+    conds = sum(e.primitive.name == "cond" for e in jax.make_jaxpr(together.update)(state, fam).jaxpr.eqns)
+    assert conds == (0 if unroll_length == 0 else 2)
     # Specialists with other loop lengths still share the rollout, and learn in their own loop.
     other = make_ppo(dataclasses.replace(cfg, minibatches=4), env, pol, 3, 4, specialist=True)
     assert epoch_loops(make_population(gen, other)) == 2

@@ -419,10 +419,14 @@ class Collector:
                                                         self.step_inputs(key_steps, t0))
         return traj, disc, state, alive
 
-    def close(self, groups, params, aux, family: TaskFamily, seg: Segment, played, carry) -> Rollout:
+    def close(self, groups, params, aux, family: TaskFamily, seg: Segment, played, carry, restart: bool = True):
         """The `Rollout` of the groups' `played` (`play`'s outputs) from `seg`. Segments
         bootstrap from the critic's value of their end state; episodes that reached the horizon
-        restart (new tasks, reset envs) for the next segment."""
+        or terminated restart (new tasks, reset envs) for the next segment, behind one `cond`
+        on whether any did. `restart` False (segments only): -> (the Rollout before the
+        restart, the lanes that ended `[L]`) for the caller to `restarted` (`collect_together`
+        does so for all N specialists behind one cond: under `vmap` theirs would be a select,
+        their resets run every update)."""
         traj = concat_groups([p[0] for p in played], axis=1)
         returns = concat_groups([p[1] for p in played], axis=1).sum(0)
         horizon = self.env.horizon
@@ -440,9 +444,16 @@ class Collector:
         done = traj.done[-1]
         traj = traj.replace(done=traj.done.at[-1].set(jnp.where(at_horizon, jnp.ones_like(done), done)))
         new = carry.replace(states=tuple(p[2] for p in played), alive=alive, ret=carry.ret + returns, t=t_end)
-        new = jax.lax.cond(jnp.any(ended), lambda c: self.restart_ended(groups, family, seg.key_tasks, seg.key_reset,
-                                                                        c, ended), lambda c: c, new)
-        return Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
+        out = Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
+        if not restart:
+            return out, ended
+        return jax.lax.cond(jnp.any(ended), lambda r: self.restarted(groups, family, seg, r, ended), lambda r: r, out)
+
+    def restarted(self, groups, family: TaskFamily, seg: Segment, rollout: Rollout, ended) -> Rollout:
+        """`rollout` (segments) with its carry's lanes where `ended [L]` on new episodes and the
+        returns of the episodes they finished."""
+        new = self.restart_ended(groups, family, seg.key_tasks, seg.key_reset, rollout.carry, ended)
+        return rollout._replace(returns=new.last_return, carry=new)
 
     def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
         """The critic's value `[L_g]` (return units) of group `g`'s env `state` at step `t`."""
@@ -904,7 +915,13 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
     traj_s, disc_s = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (traj_s, disc_s))  # [N, T, L_spec, ...]
     out_g = gen.close(groups_g, gen_state.params, gen_state.aux, family, seg_g,
                       [(traj_g, disc_g, end_g[0], end_g[2])], gen_state.rollout)
-    close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c)
-    out_s = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
-                                 end_s[2], spec_state.rollout)
-    return out_g, out_s
+    if spec_state.rollout is None:
+        close_spec = lambda p, a, f, seg, tr, d, st, al: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], None)
+        return out_g, jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s,
+                                           end_s[0], end_s[2])
+    close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c,
+                                                                   restart=False)
+    out_s, ended = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
+                                        end_s[2], spec_state.rollout)
+    restart_s = jax.vmap(lambda f, seg, r, e: spec.restarted(groups_s, f, seg, r, e))
+    return out_g, jax.lax.cond(jnp.any(ended), lambda r: restart_s(singles, seg_s, r, ended), lambda r: r, out_s)
