@@ -915,13 +915,12 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
     traj_s, disc_s = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (traj_s, disc_s))  # [N, T, L_spec, ...]
     out_g = gen.close(groups_g, gen_state.params, gen_state.aux, family, seg_g,
                       [(traj_g, disc_g, end_g[0], end_g[2])], gen_state.rollout)
-    if spec_state.rollout is None:
-        close_spec = lambda p, a, f, seg, tr, d, st, al: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], None)
-        return out_g, jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s,
-                                           end_s[0], end_s[2])
     close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c,
                                                                    restart=False)
-    out_s, ended = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
-                                        end_s[2], spec_state.rollout)
+    out_s = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
+                                 end_s[2], spec_state.rollout)
+    if spec_state.rollout is None:  # whole episodes: nothing to restart
+        return out_g, out_s
+    out_s, ended = out_s
     restart_s = jax.vmap(lambda f, seg, r, e: spec.restarted(groups_s, f, seg, r, e))
     return out_g, jax.lax.cond(jnp.any(ended), lambda r: restart_s(singles, seg_s, r, ended), lambda r: r, out_s)
