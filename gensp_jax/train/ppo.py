@@ -344,7 +344,8 @@ class Collector:
         shard = self.group_shard(groups)
         played = [self.play(g, len(groups), shard, params, aux, lanes, state, of_group(seg.alive, g),
                             of_group(seg.t0, g), seg.key_steps) for g, lanes, state in zip(groups, seg.lanes, seg.states)]
-        return self.close(groups, params, aux, family, seg, played, carry)
+        rollout = self.close(groups, params, aux, family, seg, played, carry)
+        return self.next_segment(rollout, lambda r: self.restart_ended(groups, family, seg, r))
 
     def group_shard(self, groups):
         return self.shard if len(groups) == 1 else no_sharding  # a group's lanes need not divide the mesh
@@ -380,15 +381,31 @@ class Collector:
                             ret=jnp.zeros(tasks.shape), last_return=last_return,
                             t=jnp.zeros(tasks.shape, jnp.int32), episodes=episodes)
 
-    def restart_ended(self, groups, family: TaskFamily, key_tasks, key_reset, carry: RolloutCarry, ended):
-        """`carry` with the lanes where `ended [L]` (their episode reached the horizon or
-        terminated) on new episodes, the others as they were."""
-        new = self.restart(groups, family, key_tasks, key_reset, carry.ret, carry.episodes + 1)
+    def ended(self, carry: RolloutCarry):
+        """The lanes whose episode reached the horizon or terminated (`[L]`, or `[N, L]` for a
+        vmapped population's carry): they restart before the next segment."""
+        return (carry.t >= self.env.horizon) | (carry.alive == 0)
+
+    def restart_ended(self, groups, family: TaskFamily, seg: Segment, rollout: Rollout) -> Rollout:
+        """`rollout` (segments, from `seg`) with its carry's `ended` lanes on new episodes (new
+        tasks, reset envs), the others as they were, and the returns of the episodes they finished."""
+        carry, ended = rollout.carry, self.ended(rollout.carry)
+        new = self.restart(groups, family, seg.key_tasks, seg.key_reset, carry.ret, carry.episodes + 1)
         pick = lambda mask: lambda a, b: jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
         states = tuple(jax.tree.map(pick(of_group(ended, g)), s_new, s_old)
                        for g, s_new, s_old in zip(groups, new.states, carry.states))
         rest = jax.tree.map(pick(ended), new.replace(states=()), carry.replace(states=()))
-        return rest.replace(states=states)
+        carry = rest.replace(states=states)
+        return rollout._replace(returns=carry.last_return, carry=carry)
+
+    def next_segment(self, rollout: Rollout, restart_ended) -> Rollout:
+        """`rollout` ready for the next segment: `restart_ended(rollout)` behind one `cond` on
+        whether any lane `ended` (whole episodes: as it is). A population's N vmapped rollouts
+        pass all N here with a vmapped `restart_ended` (`collect_together`): a cond inside the
+        vmap would become a select, restarting their lanes at every update."""
+        if rollout.carry is None:
+            return rollout
+        return jax.lax.cond(jnp.any(self.ended(rollout.carry)), restart_ended, lambda r: r, rollout)
 
     def lanes(self, g: LaneGroup, family: TaskFamily, all_tasks) -> "Lanes":
         """What the lanes of group `g` play, given every lane's task `all_tasks [L]`."""
@@ -419,14 +436,10 @@ class Collector:
                                                         self.step_inputs(key_steps, t0))
         return traj, disc, state, alive
 
-    def close(self, groups, params, aux, family: TaskFamily, seg: Segment, played, carry, restart: bool = True):
+    def close(self, groups, params, aux, family: TaskFamily, seg: Segment, played, carry) -> Rollout:
         """The `Rollout` of the groups' `played` (`play`'s outputs) from `seg`. Segments
-        bootstrap from the critic's value of their end state; episodes that reached the horizon
-        or terminated restart (new tasks, reset envs) for the next segment, behind one `cond`
-        on whether any did. `restart` False (segments only): -> (the Rollout before the
-        restart, the lanes that ended `[L]`) for the caller to `restarted` (`collect_together`
-        does so for all N specialists behind one cond: under `vmap` theirs would be a select,
-        their resets run every update)."""
+        bootstrap from the critic's value of their end state, and their carry holds the end
+        states; `next_segment` restarts the episodes that ended."""
         traj = concat_groups([p[0] for p in played], axis=1)
         returns = concat_groups([p[1] for p in played], axis=1).sum(0)
         horizon = self.env.horizon
@@ -435,25 +448,14 @@ class Collector:
             return Rollout(traj.replace(done=traj.done.at[-1].set(True)), seg.tasks, returns,
                            jnp.zeros(seg.tasks.shape), times)
         t_end = seg.t0 + self.length
-        at_horizon = t_end >= horizon
         alive = concat_groups([p[3] for p in played])
-        ended = at_horizon | (alive == 0)  # terminated lanes restart here too, not at the horizon
+        new = carry.replace(states=tuple(p[2] for p in played), alive=alive, ret=carry.ret + returns, t=t_end)
         value = concat_groups([self.state_value(g, params, aux, lanes, p[2], of_group(t_end, g))
                                for g, lanes, p in zip(groups, seg.lanes, played)])
-        last_value = jnp.where(ended, 0.0, value)
+        last_value = jnp.where(self.ended(new), 0.0, value)  # nothing bootstrapped where the episode ended
         done = traj.done[-1]
-        traj = traj.replace(done=traj.done.at[-1].set(jnp.where(at_horizon, jnp.ones_like(done), done)))
-        new = carry.replace(states=tuple(p[2] for p in played), alive=alive, ret=carry.ret + returns, t=t_end)
-        out = Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
-        if not restart:
-            return out, ended
-        return jax.lax.cond(jnp.any(ended), lambda r: self.restarted(groups, family, seg, r, ended), lambda r: r, out)
-
-    def restarted(self, groups, family: TaskFamily, seg: Segment, rollout: Rollout, ended) -> Rollout:
-        """`rollout` (segments) with its carry's lanes where `ended [L]` on new episodes and the
-        returns of the episodes they finished."""
-        new = self.restart_ended(groups, family, seg.key_tasks, seg.key_reset, rollout.carry, ended)
-        return rollout._replace(returns=new.last_return, carry=new)
+        traj = traj.replace(done=traj.done.at[-1].set(jnp.where(t_end >= horizon, jnp.ones_like(done), done)))
+        return Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
 
     def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
         """The critic's value `[L_g]` (return units) of group `g`'s env `state` at step `t`."""
@@ -915,12 +917,9 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
     traj_s, disc_s = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (traj_s, disc_s))  # [N, T, L_spec, ...]
     out_g = gen.close(groups_g, gen_state.params, gen_state.aux, family, seg_g,
                       [(traj_g, disc_g, end_g[0], end_g[2])], gen_state.rollout)
-    close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c,
-                                                                   restart=False)
+    close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c)
     out_s = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
                                  end_s[2], spec_state.rollout)
-    if spec_state.rollout is None:  # whole episodes: nothing to restart
-        return out_g, out_s
-    out_s, ended = out_s
-    restart_s = jax.vmap(lambda f, seg, r, e: spec.restarted(groups_s, f, seg, r, e))
-    return out_g, jax.lax.cond(jnp.any(ended), lambda r: restart_s(singles, seg_s, r, ended), lambda r: r, out_s)
+    restart_s = jax.vmap(lambda f, seg, r: spec.restart_ended(groups_s, f, seg, r))
+    return (gen.next_segment(out_g, lambda r: gen.restart_ended(groups_g, family, seg_g, r)),
+            spec.next_segment(out_s, lambda r: restart_s(singles, seg_s, r)))
