@@ -39,7 +39,7 @@ for part in "$@"; do
         --ppo-env inverted_pendulum --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 150 \
         --time-budget 90 --ours-unroll 0 --skip raw,brax --out "$OUT/whole_episodes" ;;
     profile_trained) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 --unroll-length 20 \
-        --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 --train-budget 40 \
+        --minibatches 8 --only "raw,reset,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 --train-budget 40 \
         --profile /tmp/ppo_trace_segments --out "$OUT/profile_segments" ;;
     mjx_raw_ip) timeout 120 python3 benchmarks/bench_mjx.py --families inverted_pendulum --lanes 4096 --steps 200 \
         --skip ours,brax --out "$OUT/default_solver" ;;
@@ -53,7 +53,7 @@ for part in "$@"; do
     mjx_ppo_32k) timeout 300 python3 benchmarks/bench_mjx.py $CAPPED --lanes 32768 --ppo-lanes 32768 \
         --brax-timesteps 30000000 --time-budget 40 --ours-stack on --out "$OUT/capped_32k" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
-        --unroll-length 20 --minibatches 8 --only "raw,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
+        --unroll-length 20 --minibatches 8 --only "raw,reset,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
     learn) timeout 240 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --unrolls 1 \
         --variants loop,stacked,cond,flat --profile /tmp/learn_trace --out "$OUT/learn" ;;

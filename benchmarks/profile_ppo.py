@@ -5,6 +5,8 @@ episodes of `--horizon` steps: half to the generalist, half split over N special
 row is one jitted program, timed as the median of `--repeats` calls after a warm-up:
 
   raw         the env alone over all lanes: a vmapped scan of `horizon` steps, random actions
+  reset       the env's reset of all lanes (the physics of restarting their episodes; its
+              env-steps/s column counts lanes reset): against raw / horizon, a step of them
   collect     our rollout over all lanes: policy, critic, sampling, obs normalization, env
   gen         one PPO update of the generalist alone (lanes / 2)
   gen 1 step  the same with epochs = minibatches = 1: its rollout plus one gradient step
@@ -122,9 +124,9 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
     per_task = lanes // (2 * n)
     T = env.horizon
 
-    def raw(key):
-        tasks = jax.tree.map(lambda p: jnp.asarray(p)[jnp.arange(lanes) % n], fam.params)
+    tasks = jax.tree.map(lambda p: jnp.asarray(p)[jnp.arange(lanes) % n], fam.params)  # raw's and reset's
 
+    def raw(key):
         def episode(k, task):
             def step(s, k):
                 s, r, _ = env.step(k, task, s, jax.random.normal(k, (env.act_dim,)))
@@ -132,6 +134,9 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
             return jnp.sum(jax.lax.scan(step, env.reset(k, task), jax.random.split(k, T))[1])
 
         return jax.vmap(episode)(jax.random.split(key, lanes), tasks)
+
+    def reset(key):
+        return jax.vmap(env.reset)(jax.random.split(key, lanes), tasks)
 
     _, apply, dist = make_networks(POLICY, env, n, False, cfg)
     gen_half = make_ppo(cfg, env, POLICY, n, n * per_task)
@@ -183,6 +188,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
 
     return pop, at, {
         "raw": (raw, (key,), lanes * T),
+        "reset": (reset, (key,), lanes),
         "collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
                     (state.params, state.aux, fam, key, carry), lanes * L),
         "gen": (gen_half.update, (state, fam), n * per_task * L),
