@@ -2,7 +2,10 @@
 
 The setting of `bench_mjx.py`'s PPO table (a brax-adapter family, N tasks, `--lanes` parallel
 episodes of `--horizon` steps: half to the generalist, half split over N specialists). Each
-row is one jitted program, timed as the median of `--repeats` calls after a warm-up:
+row is one jitted program, timed as the median of `--repeats` calls after a warm-up. A rollout
+row's program returns the whole `Rollout` (trajectory, last values, carry): returning only its
+returns would let XLA drop the critic and the trajectory's writes as dead code (on this CPU,
+N=4 and 64 lanes, `pop rollout` compiled to 40 dot and custom-call ops instead of 125).
 
   raw         the env alone over all lanes: a vmapped scan of `horizon` steps, random actions
   reset       the env's reset of all lanes (the physics of restarting their episodes; its
@@ -153,10 +156,10 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
     whole = Collector(env, apply, dist, lanes, ppo_config(epochs, minibatches, 1000))
 
     def pop_rollout(pop_state, fam):
-        """Both populations' rollout of `pop.update(pop_state, fam)`: the generalist's returns."""
+        """Both populations' rollout of `pop.update(pop_state, fam)`: their `Rollout`s."""
         gen, specs = pop_state.generalist, pop_state.specialists
         return collect_together(gen_half.parts.collector, spec_one.parts.collector, gen, specs, fam,
-                                split_keys(gen)[1], jax.vmap(split_keys)(specs)[:, 1])[0].returns
+                                split_keys(gen)[1], jax.vmap(split_keys)(specs)[:, 1])
 
     def learn_part(together: bool):
         """`learn together` / `learn apart`'s (fn, args, env steps), on one recorded joint rollout."""
@@ -175,7 +178,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
 
     def at(pop_state):
         gen = pop_state.generalist
-        return {"collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
+        return {"collect": (collector.collect,
                             (gen.params, gen.aux, fam, key, None if carry is None else widen(gen.rollout)), lanes * L),
                 "replay": lambda: replay_part(whole, gen.params, gen.aux, fam, key),
                 "population": (pop.update, (pop_state, fam), 2 * n * per_task * L),
@@ -189,7 +192,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
     return pop, at, {
         "raw": (raw, (key,), lanes * T),
         "reset": (reset, (key,), lanes),
-        "collect": (lambda p, a, f, k, c: collector.collect(p, a, f, k, c).returns,
+        "collect": (collector.collect,
                     (state.params, state.aux, fam, key, carry), lanes * L),
         "gen": (gen_half.update, (state, fam), n * per_task * L),
         "gen 1 step": (one_step.update, (one_step.init(key, fam), fam), n * per_task * L),

@@ -209,26 +209,31 @@ def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     assert epoch_loops(make_population(gen, other)) == 2
 
 
-def _dots_in_minibatch_loop(fn, args, minibatches: int) -> int:
-    """Matrix products in the body of `fn`'s (first) scan of length `minibatches`."""
-    def subjaxprs(eqn):
-        for v in eqn.params.values():
-            for x in (v if isinstance(v, (tuple, list)) else (v,)):
-                if hasattr(x, "eqns"):
-                    yield x
-                elif hasattr(x, "jaxpr") and hasattr(x.jaxpr, "eqns"):
-                    yield x.jaxpr
+def _subjaxprs(eqn):
+    for v in eqn.params.values():
+        for x in (v if isinstance(v, (tuple, list)) else (v,)):
+            if hasattr(x, "eqns"):
+                yield x
+            elif hasattr(x, "jaxpr") and hasattr(x.jaxpr, "eqns"):
+                yield x.jaxpr
 
+
+def _dots(jaxpr) -> int:
+    """Matrix products in `jaxpr`, nested jaxprs included."""
+    return sum((e.primitive.name == "dot_general") + sum(_dots(s) for s in _subjaxprs(e)) for e in jaxpr.eqns)
+
+
+def _dots_in_loop(fn, args, length: int) -> int:
+    """Matrix products in the body of `fn`'s (first) scan of length `length`."""
     def find(jaxpr):
         for eqn in jaxpr.eqns:
-            if eqn.primitive.name == "scan" and eqn.params["length"] == minibatches:
+            if eqn.primitive.name == "scan" and eqn.params["length"] == length:
                 return eqn.params["jaxpr"].jaxpr
-            for sub in subjaxprs(eqn):
+            for sub in _subjaxprs(eqn):
                 if (found := find(sub)) is not None:
                     return found
 
-    count = lambda j: sum((e.primitive.name == "dot_general") + sum(count(s) for s in subjaxprs(e)) for e in j.eqns)
-    return count(find(jax.make_jaxpr(fn)(*args).jaxpr))
+    return _dots(find(jax.make_jaxpr(fn)(*args).jaxpr))
 
 
 def test_stacked_minibatch_steps_are_both_populations_steps():
@@ -262,9 +267,45 @@ def test_stacked_minibatch_steps_are_both_populations_steps():
     # Measured: 1.2e-7 largest absolute difference (one float32 ulp at 1), 4e-6 relative on small entries.
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), stacked, apart)
     assert stacked[1][0].params["actor"]["params"].keys() == s.params["actor"]["params"].keys()  # cropped back
-    dots = lambda fn, args: _dots_in_minibatch_loop(fn, args, cfg.minibatches)
+    dots = lambda fn, args: _dots_in_loop(fn, args, cfg.minibatches)
     alone = dots(gen.parts.learning.learn, (g, fam, collected[0], split_keys(g)))
     assert dots(learn(True), args) == alone < dots(learn(False), args)
+
+
+@pytest.mark.parametrize("unroll_length", [0, 3])
+def test_ppo_rollout_evaluates_the_critic_once_after_its_steps(unroll_length):
+    """A separate critic is evaluated on all the rollout's observations after its last step
+    (`Collector.values`), not at each step: the values are the critic's of each step's
+    observation at that step's episode time, in return units (the value statistics of one
+    update, so not the identity), and the rollout's loop holds the actor's matrix products only."""
+    from gensp_jax.train.ppo import Collector
+
+    spec = scalar_linear(n_tasks=3, horizon=6)
+    cfg = PPOConfig(unroll_length=unroll_length)
+    trainer = make_ppo(cfg, spec.env, PolicyConfig(context="descriptor", head_hidden=(8,)), 3, 12)
+    fam = spec.train
+    state, _ = jax.jit(trainer.update)(trainer.init(jax.random.PRNGKey(0), fam), fam)
+    assert float(jnp.abs(state.aux.value.mean).max()) > 1e-3  # the denormalization is not the identity
+    collector: Collector = trainer.parts.collector
+    args = (state.params, state.aux, fam, jax.random.PRNGKey(1), state.rollout)
+    rollout = jax.jit(collector.collect)(*args)
+    T, L = rollout.traj.reward.shape
+    tid, desc = fam.task_ids[rollout.tasks], fam.descriptor[rollout.tasks]
+    times = jnp.broadcast_to(rollout.times.reshape(T, -1), (T, L))
+    for t in range(T):
+        _, v = collector.apply(state.params, rollout.traj.obs[t], tid, desc, times[t])
+        np.testing.assert_allclose(rollout.traj.value[t], collector.value(state.aux, v, rollout.tasks),
+                                   rtol=1e-6, atol=1e-6)
+    # The loop's matrix products: the actor's, and the env's (the joints' matrix dynamics).
+    env, keys = spec.env, jax.random.split(jax.random.PRNGKey(2), L)
+    lane = jax.tree.map(lambda p: jnp.asarray(p)[rollout.tasks], fam.params)
+    env_state = jax.vmap(env.reset)(keys, lane)
+    step = lambda k, s, u: jax.vmap(env.step)(k, lane, s, u)
+    env_dots = (_dots(jax.make_jaxpr(step)(keys, env_state, rollout.traj.action[0]).jaxpr)
+                + _dots(jax.make_jaxpr(jax.vmap(env.observe))(lane, env_state).jaxpr))
+    actor_dots = _dots(jax.make_jaxpr(lambda p, o: collector.apply(p, o, tid, desc, value=False)[0])(
+        state.params, rollout.traj.obs[0]).jaxpr)
+    assert actor_dots > 0 and _dots_in_loop(collector.collect, args, T) == actor_dots + env_dots
 
 
 def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():

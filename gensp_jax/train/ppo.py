@@ -2,7 +2,8 @@
 
 One update = collect `episodes` full episodes (`lax.scan` over time, lanes drawing tasks like
 the differentiable-rollout trainer), or with `unroll_length` the next steps of episodes carried
-between updates (bootstrapped from the critic) -> `compute_gae` -> `epochs` passes of
+between updates (bootstrapped from the critic), the actor alone at each step and a separate
+critic once on all the steps' observations after the last -> `compute_gae` -> `epochs` passes of
 `minibatches` clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`,
 `compute_gae`, `normalize_advantages`, `ppo_loss`. Optional behavior-cloning term for BC+RL: see `bc.py`.
 `collect_together` plays a generalist's and its specialists' lanes in one rollout, one env step
@@ -124,7 +125,7 @@ class Transition:
     raw_obs: jax.Array    # what the env emitted (the normalizer's statistics are of these)
     action: jax.Array     # pre-squash sample (Gaussian) or index (categorical)
     log_prob: jax.Array
-    value: jax.Array
+    value: jax.Array      # the critic's, in return units (filled in by `Collector.close`)
     reward: jax.Array
     done: jax.Array
     valid: jax.Array      # 1.0 while the episode had not terminated before this step
@@ -208,14 +209,16 @@ def ppo_loss(dist, apply, params, batch, cfg: PPOConfig, count=None):
 
 
 def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool, cfg: PPOConfig):
-    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc, time=None) ->
-    (out, value), dist).
+    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc, time=None, value=True)
+    -> (out, value), dist).
 
     Critic: a value head on the actor's encoder (`share_encoder`) or its own net of the same
     architecture and context (a multihead policy gets per-task value heads either way). With
     `critic_time`, the separate critic also reads the fraction of the episode elapsed `time`
     (`[...]` in [0, 1)): a finite-horizon value depends on the time to go, which the actor's
-    observation does not show."""
+    observation does not show. `value=False` skips a separate critic (`(out, None)`), so that a
+    rollout can evaluate it once on all its steps' observations (`Collector.close`); a shared
+    encoder's value head comes with the actor's output either way."""
     dist = distribution_for(env, cfg)
     n_actions = getattr(env, "n_actions", None)
     width = n_actions or (2 * env.act_dim if cfg.log_std == "state_dependent" else env.act_dim)
@@ -240,11 +243,13 @@ def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool
             params["log_std"] = jnp.full((env.act_dim,), cfg.init_log_std, jnp.float32)
         return params
 
-    def apply(params, obs, tid, desc, time=None):
+    def apply(params, obs, tid, desc, time=None, value=True):
         if critic is None:
             return actor.apply(params["actor"], obs, tid, desc)
-        value = critic.apply(params["critic"], critic_input(obs, time), tid, desc)[..., 0]
-        return actor.apply(params["actor"], obs, tid, desc), value
+        out = actor.apply(params["actor"], obs, tid, desc)
+        if not value:
+            return out, None
+        return out, critic.apply(params["critic"], critic_input(obs, time), tid, desc)[..., 0]
 
     return init, apply, dist
 
@@ -444,6 +449,8 @@ class Collector:
         returns = concat_groups([p[1] for p in played], axis=1).sum(0)
         horizon = self.env.horizon
         times = self.step_times(seg.t0) / horizon
+        if traj.value is None:
+            traj = traj.replace(value=self.values(params, aux, family, seg.tasks, traj.obs, times))
         if carry is None:  # The episode ends at the horizon: the last step is terminal.
             return Rollout(traj.replace(done=traj.done.at[-1].set(True)), seg.tasks, returns,
                            jnp.zeros(seg.tasks.shape), times)
@@ -456,6 +463,15 @@ class Collector:
         done = traj.done[-1]
         traj = traj.replace(done=traj.done.at[-1].set(jnp.where(t_end >= horizon, jnp.ones_like(done), done)))
         return Rollout(traj, seg.tasks, new.last_return, last_value, times, new)
+
+    def values(self, params, aux, family: TaskFamily, tasks, obs, times):
+        """The critic's values `[T, L]` (return units) of a rollout's normalized observations `obs
+        [T, L, obs_dim]` at the episode fractions `times` (`[T]` or `[T, L]`), the lanes playing
+        `tasks [L]`: one batched evaluation after the last step, where a separate critic's
+        evaluation at each step would be a set of kernels per step inside the rollout's loop."""
+        tid, desc = family.task_ids[tasks], family.descriptor[tasks]
+        critic = lambda o, time: self.value(aux, self.apply(params, o, tid, desc, time)[1], tasks)
+        return jax.vmap(critic)(obs, times)
 
     def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
         """The critic's value `[L_g]` (return units) of group `g`'s env `state` at step `t`."""
@@ -482,8 +498,8 @@ class Collector:
         k_act, k_env = jax.random.split(key_t)
         raw_obs = jax.vmap(g.env.observe)(lanes.lane, state)
         obs = self.normalize(aux, raw_obs)
-        out, value = self.apply(params, obs, lanes.tid, lanes.desc, t / g.env.horizon)
-        value = self.value(aux, value, lanes.tasks)
+        out, value = self.apply(params, obs, lanes.tid, lanes.desc, t / g.env.horizon, value=False)
+        value = None if value is None else self.value(aux, value, lanes.tasks)  # None: `close` evaluates it
         log_std = params.get("log_std")
         u = self.dist.sample(group_key(k_act, g.index, n_groups), out, log_std)
         if lanes.act_mask is not None:  # padded dims: a fixed 0, out of the physics and the loss
@@ -522,7 +538,7 @@ class Action:
     raw_obs: jax.Array
     obs: jax.Array
     log_prob: jax.Array
-    value: jax.Array
+    value: jax.Array | None  # None: a separate critic, evaluated after the rollout (`Collector.values`)
     env_keys: jax.Array
 
 
