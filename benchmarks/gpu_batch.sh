@@ -13,8 +13,10 @@
 # (mjx_ppo_capped's rows, raw, ours and brax, with ours' minibatch steps stacked,
 # make_ppo(stack=True)), mjx_ppo_loop (ours unstacked, as in mjx_ppo_capped), mjx_ppo_u40 (ours stacked and
 # brax playing 40 steps per lane per update in 8 minibatches: half the gradient steps per env
-# step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's); output
-# under $OUT. `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 learn` fit one call each.
+# step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's),
+# mjx_ppo_ab (raw, then ours stacked and unstacked, no brax, 20 s of training each: at most 190 s,
+# for a call that starts with little device time left); output under $OUT.
+# `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -52,6 +54,10 @@ for part in "$@"; do
         --skip raw --out "$OUT/u40_stacked" ;;
     mjx_ppo_32k) timeout 300 python3 benchmarks/bench_mjx.py $CAPPED --lanes 32768 --ppo-lanes 32768 \
         --brax-timesteps 30000000 --time-budget 40 --ours-stack on --out "$OUT/capped_32k" ;;
+    mjx_ppo_ab) timeout 100 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 --skip brax --ours-stack on \
+        --out "$OUT/ab_stacked"
+      timeout 90 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 --skip raw,brax --ours-stack off \
+        --out "$OUT/ab_loop" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
         --unroll-length 20 --minibatches 8 --only "raw,reset,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;

@@ -295,7 +295,7 @@ def test_ppo_rollout_evaluates_the_critic_once_after_its_steps(unroll_length):
     for t in range(T):
         _, v = collector.apply(state.params, rollout.traj.obs[t], tid, desc, times[t])
         np.testing.assert_allclose(rollout.traj.value[t], collector.value(state.aux, v, rollout.tasks),
-                                   rtol=1e-6, atol=1e-6)
+                                   rtol=1e-6, atol=1e-6)  # float32 rounding of products of other batch shapes
     # The loop's matrix products: the actor's, and the env's (the joints' matrix dynamics).
     env, keys = spec.env, jax.random.split(jax.random.PRNGKey(2), L)
     lane = jax.tree.map(lambda p: jnp.asarray(p)[rollout.tasks], fam.params)
