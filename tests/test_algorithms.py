@@ -277,7 +277,8 @@ def test_ppo_rollout_evaluates_the_critic_once_after_its_steps(unroll_length):
     """A separate critic is evaluated on all the rollout's observations after its last step
     (`Collector.values`), not at each step: the values are the critic's of each step's
     observation at that step's episode time, in return units (the value statistics of one
-    update, so not the identity), and the rollout's loop holds the actor's matrix products only."""
+    update, so not the identity), and the rollout's loop holds the actor's and the env's matrix
+    products only."""
     from gensp_jax.train.ppo import Collector
 
     spec = scalar_linear(n_tasks=3, horizon=6)

@@ -125,7 +125,7 @@ class Transition:
     raw_obs: jax.Array    # what the env emitted (the normalizer's statistics are of these)
     action: jax.Array     # pre-squash sample (Gaussian) or index (categorical)
     log_prob: jax.Array
-    value: jax.Array      # the critic's, in return units (filled in by `Collector.close`)
+    value: jax.Array      # the critic's, in return units (a separate critic's from `Collector.values`)
     reward: jax.Array
     done: jax.Array
     valid: jax.Array      # 1.0 while the episode had not terminated before this step
@@ -209,20 +209,21 @@ def ppo_loss(dist, apply, params, batch, cfg: PPOConfig, count=None):
 
 
 def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool, cfg: PPOConfig):
-    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc, time=None, value=True)
-    -> (out, value), dist).
+    """(init(key, obs, tid, desc) -> params, apply(params, obs, tid, desc, time=None, value=True,
+    actor=True) -> (out, value), dist).
 
     Critic: a value head on the actor's encoder (`share_encoder`) or its own net of the same
     architecture and context (a multihead policy gets per-task value heads either way). With
     `critic_time`, the separate critic also reads the fraction of the episode elapsed `time`
     (`[...]` in [0, 1)): a finite-horizon value depends on the time to go, which the actor's
-    observation does not show. `value=False` skips a separate critic (`(out, None)`), so that a
-    rollout can evaluate it once on all its steps' observations (`Collector.close`); a shared
-    encoder's value head comes with the actor's output either way."""
+    observation does not show. A separate critic and the actor can be evaluated alone: `value=False`
+    gives `(out, None)`, `actor=False` `(None, value)`, so that a rollout's steps run the actor and
+    its critic runs once on all their observations (`Collector.values`); a shared encoder's value
+    head comes with the actor's output either way."""
     dist = distribution_for(env, cfg)
     n_actions = getattr(env, "n_actions", None)
     width = n_actions or (2 * env.act_dim if cfg.log_std == "state_dependent" else env.act_dim)
-    actor = policy.build(width, n_tasks, specialist, value_head=cfg.share_encoder, out_scale=0.01,
+    actor_net = policy.build(width, n_tasks, specialist, value_head=cfg.share_encoder, out_scale=0.01,
                          skip_dim=n_actions or env.act_dim)
     critic = None if cfg.share_encoder else policy.build(1, n_tasks, specialist, critic=True)
     learn_std = isinstance(dist, Gaussian) and cfg.log_std == "state_independent"
@@ -236,20 +237,19 @@ def make_networks(policy: PolicyConfig, env: Env, n_tasks: int, specialist: bool
 
     def init(key, obs, tid, desc):
         k_actor, k_critic = jax.random.split(key)
-        params = {"actor": actor.init(k_actor, obs, tid, desc)}
+        params = {"actor": actor_net.init(k_actor, obs, tid, desc)}
         if critic is not None:
             params["critic"] = critic.init(k_critic, critic_input(obs, None), tid, desc)
         if learn_std:
             params["log_std"] = jnp.full((env.act_dim,), cfg.init_log_std, jnp.float32)
         return params
 
-    def apply(params, obs, tid, desc, time=None, value=True):
+    def apply(params, obs, tid, desc, time=None, value=True, actor=True):
         if critic is None:
-            return actor.apply(params["actor"], obs, tid, desc)
-        out = actor.apply(params["actor"], obs, tid, desc)
-        if not value:
-            return out, None
-        return out, critic.apply(params["critic"], critic_input(obs, time), tid, desc)[..., 0]
+            return actor_net.apply(params["actor"], obs, tid, desc)
+        out = actor_net.apply(params["actor"], obs, tid, desc) if actor else None
+        v = critic.apply(params["critic"], critic_input(obs, time), tid, desc)[..., 0] if value else None
+        return out, v
 
     return init, apply, dist
 
@@ -470,7 +470,7 @@ class Collector:
         `tasks [L]`: one batched evaluation after the last step, where a separate critic's
         evaluation at each step would be a set of kernels per step inside the rollout's loop."""
         tid, desc = family.task_ids[tasks], family.descriptor[tasks]
-        critic = lambda o, time: self.value(aux, self.apply(params, o, tid, desc, time)[1], tasks)
+        critic = lambda o, time: self.value(aux, self.apply(params, o, tid, desc, time, actor=False)[1], tasks)
         return jax.vmap(critic)(obs, times)
 
     def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
