@@ -92,7 +92,8 @@ def record(collector: Collector, params, aux, family, key):
 
     def step(state, inputs):
         key_t, t = inputs
-        act = collector.decide(g, 1, no_sharding, params, aux, lanes, state, key_t, t)
+        raw_obs = jax.vmap(g.env.observe)(lanes.lane, state)
+        act = collector.decide(g, 1, no_sharding, params, aux, lanes, raw_obs, key_t, t)
         u = collector.dist.postprocess(act.u)
         nxt, _, _ = jax.vmap(g.env.step)(act.env_keys, lanes.lane, state, u)
         return nxt, (state, u, act.env_keys)

@@ -218,13 +218,17 @@ def _subjaxprs(eqn):
                 yield x.jaxpr
 
 
+def _count(jaxpr, names=("dot_general",)) -> int:
+    """Equations of the primitives `names` (default: matrix products) in `jaxpr`, nested jaxprs included."""
+    return sum((e.primitive.name in names) + sum(_count(s, names) for s in _subjaxprs(e)) for e in jaxpr.eqns)
+
+
 def _dots(jaxpr) -> int:
-    """Matrix products in `jaxpr`, nested jaxprs included."""
-    return sum((e.primitive.name == "dot_general") + sum(_dots(s) for s in _subjaxprs(e)) for e in jaxpr.eqns)
+    return _count(jaxpr)
 
 
-def _dots_in_loop(fn, args, length: int) -> int:
-    """Matrix products in the body of `fn`'s (first) scan of length `length`."""
+def _count_in_loop(fn, args, length: int, names=("dot_general",)) -> int:
+    """`_count` in the body of `fn`'s (first) scan of length `length`."""
     def find(jaxpr):
         for eqn in jaxpr.eqns:
             if eqn.primitive.name == "scan" and eqn.params["length"] == length:
@@ -233,7 +237,45 @@ def _dots_in_loop(fn, args, length: int) -> int:
                 if (found := find(sub)) is not None:
                     return found
 
-    return _dots(find(jax.make_jaxpr(fn)(*args).jaxpr))
+    return _count(find(jax.make_jaxpr(fn)(*args).jaxpr), names)
+
+
+class _WideStateEnv:
+    """An env whose state carries `extra` more leaves beside its own, as an MJX state carries
+    its many fields."""
+
+    def __init__(self, env, extra: int):
+        self._env, self.extra = env, extra
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, key, task):
+        return self._env.reset(key, task), tuple(jnp.zeros(()) for _ in range(self.extra))
+
+    def step(self, key, task, state, action):
+        inner, reward, done = self._env.step(key, task, state[0], action)
+        return (inner, tuple(x + 1.0 for x in state[1])), reward, done
+
+    def observe(self, task, state):
+        return self._env.observe(task, state[0])
+
+
+def test_ppo_population_rollout_keeps_all_lanes_env_states_one_batch():
+    """`collect_together` carries the env states of both populations' lanes as one batch
+    through its loop: the loop's concatenations and slices do not grow with the state's leaves
+    (split per population at each step, every leaf was a concatenation and two slices per step,
+    each a kernel of its own on a GPU)."""
+    spec = scalar_linear(n_tasks=3, horizon=8)
+    cfg = PPOConfig(updates=3, epochs=2, minibatches=2, unroll_length=4)
+    pol = PolicyConfig(context="descriptor", head_hidden=(8,))
+    counts = []
+    for extra in (0, 5):
+        env = _WideStateEnv(spec.env, extra)
+        pop = make_population(make_ppo(cfg, env, pol, 3, 12), make_ppo(cfg, env, pol, 3, 4, specialist=True))
+        state = pop.init(jax.random.PRNGKey(0), spec.train)
+        counts.append(_count_in_loop(pop.update, (state, spec.train), cfg.unroll_length, ("concatenate", "slice")))
+    assert counts[0] == counts[1]
 
 
 def test_stacked_minibatch_steps_are_both_populations_steps():
@@ -267,7 +309,7 @@ def test_stacked_minibatch_steps_are_both_populations_steps():
     # Measured: 1.2e-7 largest absolute difference (one float32 ulp at 1), 4e-6 relative on small entries.
     jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), stacked, apart)
     assert stacked[1][0].params["actor"]["params"].keys() == s.params["actor"]["params"].keys()  # cropped back
-    dots = lambda fn, args: _dots_in_loop(fn, args, cfg.minibatches)
+    dots = lambda fn, args: _count_in_loop(fn, args, cfg.minibatches)
     alone = dots(gen.parts.learning.learn, (g, fam, collected[0], split_keys(g)))
     assert dots(learn(True), args) == alone < dots(learn(False), args)
 
@@ -306,7 +348,7 @@ def test_ppo_rollout_evaluates_the_critic_once_after_its_steps(unroll_length):
                 + _dots(jax.make_jaxpr(jax.vmap(env.observe))(lane, env_state).jaxpr))
     actor_dots = _dots(jax.make_jaxpr(lambda p, o: collector.apply(p, o, tid, desc, value=False)[0])(
         state.params, rollout.traj.obs[0]).jaxpr)
-    assert actor_dots > 0 and _dots_in_loop(collector.collect, args, T) == actor_dots + env_dots
+    assert actor_dots > 0 and _count_in_loop(collector.collect, args, T) == actor_dots + env_dots
 
 
 def test_ppo_segments_carry_episodes_and_bootstrap_from_the_critic():

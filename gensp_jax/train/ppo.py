@@ -7,7 +7,8 @@ critic once on all the steps' observations after the last -> `compute_gae` -> `e
 `minibatches` clipped-surrogate steps (`lax.scan` over both). Small pure pieces: `collect`,
 `compute_gae`, `normalize_advantages`, `ppo_loss`. Optional behavior-cloning term for BC+RL: see `bc.py`.
 `collect_together` plays a generalist's and its specialists' lanes in one rollout, one env step
-for both per time step (`make_population` uses it through `Trainer.parts`).
+for both per time step, their env states one batch through the loop (`make_population` uses it
+through `Trainer.parts`).
 """
 
 from __future__ import annotations
@@ -432,13 +433,15 @@ class Collector:
         env = g.env
 
         def step(carry, inputs):
-            key_t, t = inputs
-            act = self.decide(g, n_groups, shard, params, aux, lanes, carry[0], key_t, t)
-            state, reward, done = jax.vmap(env.step)(act.env_keys, lanes.lane, carry[0], self.dist.postprocess(act.u))
-            return self.advance(carry, act, state, reward, done, env.discount)
+            (state, lanes_carry), (key_t, t) = carry, inputs
+            raw_obs = jax.vmap(env.observe)(lanes.lane, state)
+            act = self.decide(g, n_groups, shard, params, aux, lanes, raw_obs, key_t, t)
+            state, reward, done = jax.vmap(env.step)(act.env_keys, lanes.lane, state, self.dist.postprocess(act.u))
+            lanes_carry, out = self.advance(lanes_carry, act, reward, done, env.discount)
+            return (state, lanes_carry), out
 
-        (state, _, alive), (traj, disc) = jax.lax.scan(step, self.start_carry(state, alive, t0),
-                                                        self.step_inputs(key_steps, t0))
+        (state, (_, alive)), (traj, disc) = jax.lax.scan(step, (state, self.start_carry(alive, t0)),
+                                                          self.step_inputs(key_steps, t0))
         return traj, disc, state, alive
 
     def close(self, groups, params, aux, family: TaskFamily, seg: Segment, played, carry) -> Rollout:
@@ -490,13 +493,15 @@ class Collector:
         """`[T]` or `[T, L]`: the episode's step at each of the `length` steps from `t0` (`[]` or `[L]`)."""
         return t0 + jnp.arange(self.length).reshape((self.length,) + (1,) * jnp.ndim(t0))
 
-    def start_carry(self, state, alive, t0):
-        return state, jnp.asarray(self.env.discount, jnp.float32) ** t0, alive
+    def start_carry(self, alive, t0):
+        """The lanes' part of the rollout's carry besides their env states: (the discount at step
+        `t0`, `alive`)."""
+        return jnp.asarray(self.env.discount, jnp.float32) ** t0, alive
 
-    def decide(self, g: LaneGroup, n_groups: int, shard, params, aux, lanes: "Lanes", state, key_t, t) -> "Action":
-        """The policy's sample for the lanes' env `state` at step `t`, and the env's step keys."""
+    def decide(self, g: LaneGroup, n_groups: int, shard, params, aux, lanes: "Lanes", raw_obs, key_t, t) -> "Action":
+        """The policy's sample for the lanes' observations `raw_obs` (as the env emitted them) at
+        step `t`, and the env's step keys."""
         k_act, k_env = jax.random.split(key_t)
-        raw_obs = jax.vmap(g.env.observe)(lanes.lane, state)
         obs = self.normalize(aux, raw_obs)
         out, value = self.apply(params, obs, lanes.tid, lanes.desc, t / g.env.horizon, value=False)
         value = None if value is None else self.value(aux, value, lanes.tasks)  # None: `close` evaluates it
@@ -509,13 +514,13 @@ class Collector:
         return Action(u=u, raw_obs=raw_obs, obs=obs, log_prob=logp, value=value, env_keys=env_keys)
 
     @staticmethod
-    def advance(carry, act: "Action", state, reward, done, discount: float):
-        """-> (next carry, (Transition, discounted reward)) after the env stepped to `state`."""
-        _, disc, alive = carry
+    def advance(carry, act: "Action", reward, done, discount: float):
+        """-> (next `start_carry`, (Transition, discounted reward)) after the env stepped with `act`."""
+        disc, alive = carry
         reward = reward * alive  # an env may keep paying after its terminal step; we do not
         tr = Transition(obs=act.obs, raw_obs=act.raw_obs, action=act.u, log_prob=act.log_prob, value=act.value,
                         reward=reward, done=done, valid=alive)
-        return (state, disc * discount, alive * (1.0 - done)), (tr, disc * reward)
+        return (disc * discount, alive * (1.0 - done)), (tr, disc * reward)
 
 
 @struct.dataclass
@@ -893,7 +898,9 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
     """`gen.collect` of the generalist and `vmap(spec.collect)` of the N specialists (state
     leaves and `keys_spec` lead with `[N]`, specialist i on `family.singletons()` i) in one
     scan over time, with one `env.step` over all their lanes per step: on a GPU the physics step
-    is bound by kernel launches, not lanes, so this halves the rollout's time. Same keys, so the
+    is bound by kernel launches, not lanes, so this halves the rollout's time. The loop carries
+    all lanes' env states as one batch (the generalist's lanes first), observes them once per
+    step and splits only the observations, rewards and dones per population. Same keys, so the
     same episodes as the two separate rollouts. -> (gen's Rollout, the specialists' with leaves
     `[N, ...]`)."""
     env, singles = gen.env, family.singletons()
@@ -909,33 +916,36 @@ def collect_together(gen: Collector, spec: Collector, gen_state: TrainState, spe
     head = lambda tree: jax.tree.map(lambda x: x[:gen.episodes], tree)
     tail = lambda tree: jax.tree.map(lambda x: x[gen.episodes:].reshape((n, per) + x.shape[1:]), tree)
     lane_all = cat(lanes_g.lane, lanes_s.lane)
-    decide_spec = jax.vmap(lambda p, a, lanes, st, k, t: spec.decide(g_spec, 1, no_sharding, p, a, lanes, st, k, t))
+    decide_spec = jax.vmap(lambda p, a, lanes, o, k, t: spec.decide(g_spec, 1, no_sharding, p, a, lanes, o, k, t))
+    advance_spec = jax.vmap(lambda c, a, r, d: spec.advance(c, a, r, d, env.discount))
 
-    def step(carry, inputs):
-        carry_g, carry_s = carry
+    def step(carry, inputs):  # carry: all lanes' env states, then each population's `start_carry`
+        state, carry_g, carry_s = carry
         key_g, key_s, t_g, t_s = inputs
-        act_g = gen.decide(g, 1, no_sharding, gen_state.params, gen_state.aux, lanes_g, carry_g[0], key_g, t_g)
-        act_s = decide_spec(spec_state.params, spec_state.aux, lanes_s, carry_s[0], key_s, t_s)
-        state, reward, done = jax.vmap(env.step)(
-            cat(act_g.env_keys, act_s.env_keys), lane_all, cat(carry_g[0], carry_s[0]),
-            cat(gen.dist.postprocess(act_g.u), spec.dist.postprocess(act_s.u)))
-        out_g = gen.advance(carry_g, act_g, *head((state, reward, done)), env.discount)
-        out_s = jax.vmap(lambda c, a, st, r, d: spec.advance(c, a, st, r, d, env.discount))(
-            carry_s, act_s, *tail((state, reward, done)))
-        return (out_g[0], out_s[0]), (out_g[1], out_s[1])
+        raw_obs = jax.vmap(env.observe)(lane_all, state)
+        act_g = gen.decide(g, 1, no_sharding, gen_state.params, gen_state.aux, lanes_g, head(raw_obs), key_g, t_g)
+        act_s = decide_spec(spec_state.params, spec_state.aux, lanes_s, tail(raw_obs), key_s, t_s)
+        state, reward, done = jax.vmap(env.step)(cat(act_g.env_keys, act_s.env_keys), lane_all, state,
+                                                 cat(gen.dist.postprocess(act_g.u), spec.dist.postprocess(act_s.u)))
+        carry_g, out_g = gen.advance(carry_g, act_g, *head((reward, done)), env.discount)
+        carry_s, out_s = advance_spec(carry_s, act_s, *tail((reward, done)))
+        return (state, carry_g, carry_s), (out_g, out_s)
 
-    init = (gen.start_carry(seg_g.states[0], seg_g.alive, seg_g.t0),
-            jax.vmap(spec.start_carry)(seg_s.states[0], seg_s.alive, seg_s.t0))
+    # Split per population at each step, every env state leaf would be a concatenation and two
+    # slices per step (capped `inverted_pendulum` on the CPU: 157 of the loop body's 292 ops).
+    init = (cat(seg_g.states[0], seg_s.states[0]), gen.start_carry(seg_g.alive, seg_g.t0),
+            jax.vmap(spec.start_carry)(seg_s.alive, seg_s.t0))
     keys_g, ts_g = gen.step_inputs(seg_g.key_steps, seg_g.t0)
     keys_s, ts_s = jax.vmap(spec.step_inputs)(seg_s.key_steps, seg_s.t0)  # [N, T]
     xs = (keys_g, jnp.swapaxes(keys_s, 0, 1), ts_g, jnp.swapaxes(ts_s, 0, 1))
-    (end_g, end_s), ((traj_g, disc_g), (traj_s, disc_s)) = jax.lax.scan(step, init, xs)
+    (end, (_, end_alive_g), (_, end_alive_s)), ((traj_g, disc_g), (traj_s, disc_s)) = jax.lax.scan(step, init, xs)
+    end_g, end_s = head(end), tail(end)
     traj_s, disc_s = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), (traj_s, disc_s))  # [N, T, L_spec, ...]
     out_g = gen.close(groups_g, gen_state.params, gen_state.aux, family, seg_g,
-                      [(traj_g, disc_g, end_g[0], end_g[2])], gen_state.rollout)
+                      [(traj_g, disc_g, end_g, end_alive_g)], gen_state.rollout)
     close_spec = lambda p, a, f, seg, tr, d, st, al, c: spec.close(groups_s, p, a, f, seg, [(tr, d, st, al)], c)
-    out_s = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s[0],
-                                 end_s[2], spec_state.rollout)
+    out_s = jax.vmap(close_spec)(spec_state.params, spec_state.aux, singles, seg_s, traj_s, disc_s, end_s,
+                                 end_alive_s, spec_state.rollout)
     restart_s = jax.vmap(lambda f, seg, r: spec.restart_ended(groups_s, f, seg, r))
     return (gen.next_segment(out_g, lambda r: gen.restart_ended(groups_g, family, seg_g, r)),
             spec.next_segment(out_s, lambda r: restart_s(singles, seg_s, r)))
