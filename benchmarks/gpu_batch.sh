@@ -16,7 +16,8 @@
 # step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's),
 # mjx_ppo_ab (raw, then ours stacked and unstacked, no brax, 20 s of training each: at most 190 s,
 # for a call that starts with little device time left); output under $OUT.
-# `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 learn` fit one call each.
+# `mjx_ppo_ab mjx_ppo_32k` (the next call, RESULTS' session 16), `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop`
+# and `mjx_ppo_u40 learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
