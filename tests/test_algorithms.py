@@ -223,10 +223,6 @@ def _count(jaxpr, names=("dot_general",)) -> int:
     return sum((e.primitive.name in names) + sum(_count(s, names) for s in _subjaxprs(e)) for e in jaxpr.eqns)
 
 
-def _dots(jaxpr) -> int:
-    return _count(jaxpr)
-
-
 def _count_in_loop(fn, args, length: int, names=("dot_general",)) -> int:
     """`_count` in the body of `fn`'s (first) scan of length `length`."""
     def find(jaxpr):
@@ -344,9 +340,9 @@ def test_ppo_rollout_evaluates_the_critic_once_after_its_steps(unroll_length):
     lane = jax.tree.map(lambda p: jnp.asarray(p)[rollout.tasks], fam.params)
     env_state = jax.vmap(env.reset)(keys, lane)
     step = lambda k, s, u: jax.vmap(env.step)(k, lane, s, u)
-    env_dots = (_dots(jax.make_jaxpr(step)(keys, env_state, rollout.traj.action[0]).jaxpr)
-                + _dots(jax.make_jaxpr(jax.vmap(env.observe))(lane, env_state).jaxpr))
-    actor_dots = _dots(jax.make_jaxpr(lambda p, o: collector.apply(p, o, tid, desc, value=False)[0])(
+    env_dots = (_count(jax.make_jaxpr(step)(keys, env_state, rollout.traj.action[0]).jaxpr)
+                + _count(jax.make_jaxpr(jax.vmap(env.observe))(lane, env_state).jaxpr))
+    actor_dots = _count(jax.make_jaxpr(lambda p, o: collector.apply(p, o, tid, desc, value=False)[0])(
         state.params, rollout.traj.obs[0]).jaxpr)
     assert actor_dots > 0 and _count_in_loop(collector.collect, args, T) == actor_dots + env_dots
 
