@@ -473,14 +473,18 @@ class Collector:
         `tasks [L]`: one batched evaluation after the last step, where a separate critic's
         evaluation at each step would be a set of kernels per step inside the rollout's loop."""
         tid, desc = family.task_ids[tasks], family.descriptor[tasks]
-        critic = lambda o, time: self.value(aux, self.apply(params, o, tid, desc, time, actor=False)[1], tasks)
-        return jax.vmap(critic)(obs, times)
+        return jax.vmap(lambda o, time: self.value_of(params, aux, o, tid, desc, time, tasks))(obs, times)
 
     def state_value(self, g: LaneGroup, params, aux, lanes: "Lanes", state, t):
         """The critic's value `[L_g]` (return units) of group `g`'s env `state` at step `t`."""
         obs = self.normalize(aux, jax.vmap(g.env.observe)(lanes.lane, state))
-        _, value = self.apply(params, obs, lanes.tid, lanes.desc, t / g.env.horizon)
-        return self.value(aux, value, lanes.tasks)
+        return self.value_of(params, aux, obs, lanes.tid, lanes.desc, t / g.env.horizon, lanes.tasks)
+
+    def value_of(self, params, aux, obs, tid, desc, time, tasks):
+        """The critic's value `[L]` (return units) of `[L]` lanes' normalized observations `obs`
+        at the episode fraction `time`, the lanes playing `tasks` (the actor is not evaluated
+        unless it shares the critic's encoder)."""
+        return self.value(aux, self.apply(params, obs, tid, desc, time, actor=False)[1], tasks)
 
     # The pieces of one step, so that `collect_together` can play two populations' lanes with one
     # env.step per time step.
