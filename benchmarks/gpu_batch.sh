@@ -15,9 +15,10 @@
 # brax playing 40 steps per lane per update in 8 minibatches: half the gradient steps per env
 # step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's),
 # mjx_ppo_ab (raw, then ours stacked and unstacked, no brax, 20 s of training each: at most 190 s,
-# for a call that starts with little device time left); output under $OUT.
+# for a call that starts with little device time left), loop_ops (loop_ops.py: the ops a step of
+# the rollout and of raw holds on this backend, compiles only); output under $OUT.
 # `mjx_ppo_ab mjx_ppo_32k` (the next call, RESULTS' session 16), `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop`
-# and `mjx_ppo_u40 learn` fit one call each.
+# and `mjx_ppo_u40 learn loop_ops` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -59,8 +60,10 @@ for part in "$@"; do
         --out "$OUT/ab_stacked"
       timeout 90 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 --skip raw,brax --ours-stack off \
         --out "$OUT/ab_loop" ;;
+    loop_ops) timeout 200 python3 benchmarks/loop_ops.py --lanes 4096 --n-tasks 16 --solver 2,5 --top 12 \
+        --rows "pop rollout:20,raw:200,raw states:200" --out "$OUT" ;;
     profile_trained_capped) timeout 360 python3 benchmarks/profile_ppo.py --lanes 4096 --n-tasks 16 \
-        --unroll-length 20 --minibatches 8 --only "raw,reset,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
+        --unroll-length 20 --minibatches 8 --only "raw,raw states,reset,collect,population,pop rollout,replay,learn together,learn apart" --train-to 150 \
         --train-budget 40 --solver 2,5 --out "$OUT/profile_capped" ;;
     learn) timeout 240 python3 benchmarks/bench_learn.py --lanes 4096 --n-tasks 16 --solver 2,5 --unrolls 1 \
         --variants loop,stacked,cond,flat --profile /tmp/learn_trace --out "$OUT/learn" ;;

@@ -7,7 +7,10 @@ row's program returns the whole `Rollout` (trajectory, last values, carry): retu
 returns would let XLA drop the critic and the trajectory's writes as dead code (on this CPU,
 N=4 and 64 lanes, `pop rollout` compiled to 40 dot and custom-call ops instead of 125).
 
-  raw         the env alone over all lanes: a vmapped scan of `horizon` steps, random actions
+  raw         the env alone over all lanes: a vmapped scan of `horizon` steps, random actions;
+              it returns the rewards only, so XLA drops what no later reward reads (the
+              adapter's freeze of most state leaves: `loop_ops.py`)
+  raw states  the same returning the end states too, as a rollout that carries them must
   reset       the env's reset of all lanes (the physics of restarting their episodes; its
               env-steps/s column counts lanes reset): against raw / horizon, a step of them
   collect     our rollout over all lanes: policy, critic, sampling, obs normalization, env
@@ -130,12 +133,13 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
 
     tasks = jax.tree.map(lambda p: jnp.asarray(p)[jnp.arange(lanes) % n], fam.params)  # raw's and reset's
 
-    def raw(key):
+    def raw(key, keep_states: bool = False):
         def episode(k, task):
             def step(s, k):
                 s, r, _ = env.step(k, task, s, jax.random.normal(k, (env.act_dim,)))
                 return s, r
-            return jnp.sum(jax.lax.scan(step, env.reset(k, task), jax.random.split(k, T))[1])
+            end, rewards = jax.lax.scan(step, env.reset(k, task), jax.random.split(k, T))
+            return (end, jnp.sum(rewards)) if keep_states else jnp.sum(rewards)
 
         return jax.vmap(episode)(jax.random.split(key, lanes), tasks)
 
@@ -192,6 +196,7 @@ def parts(spec, lanes: int, n: int, epochs: int, minibatches: int, unroll_length
 
     return pop, at, {
         "raw": (raw, (key,), lanes * T),
+        "raw states": (lambda k: raw(k, keep_states=True), (key,), lanes * T),
         "reset": (reset, (key,), lanes),
         "collect": (collector.collect,
                     (state.params, state.aux, fam, key, carry), lanes * L),
