@@ -15,10 +15,11 @@
 # brax playing 40 steps per lane per update in 8 minibatches: half the gradient steps per env
 # step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's),
 # mjx_ppo_ab (raw, then ours stacked and unstacked, no brax, 20 s of training each: at most 190 s,
-# for a call that starts with little device time left), loop_ops (loop_ops.py: the ops a step of
+# for a call that starts with little device time left), mjx_ppo_graphs (mjx_ppo_ab's raw and stacked rows
+# with CUDA graphs over while loops and conditionals, $WHILE_GRAPHS), loop_ops (loop_ops.py: the ops a step of
 # the rollout and of raw holds on this backend, compiles only); output under $OUT.
 # `mjx_ppo_ab mjx_ppo_32k` (the next call, RESULTS' session 16), `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop`
-# and `mjx_ppo_u40 learn loop_ops` fit one call each.
+# and `mjx_ppo_u40 mjx_ppo_graphs learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -56,6 +57,8 @@ for part in "$@"; do
         --skip raw --out "$OUT/u40_stacked" ;;
     mjx_ppo_32k) timeout 300 python3 benchmarks/bench_mjx.py $CAPPED --lanes 32768 --ppo-lanes 32768 \
         --brax-timesteps 30000000 --time-budget 40 --ours-stack on --out "$OUT/capped_32k" ;;
+    mjx_ppo_graphs) XLA_FLAGS="$WHILE_GRAPHS" timeout 100 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 \
+        --skip brax --ours-stack on --out "$OUT/graphs_stacked" ;;
     mjx_ppo_ab) timeout 100 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 --skip brax --ours-stack on \
         --out "$OUT/ab_stacked"
       timeout 90 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 --skip raw,brax --ours-stack off \
