@@ -16,10 +16,11 @@
 # step), mjx_ppo_32k (mjx_ppo_stacked at 32768 lanes; later flags override $CAPPED's),
 # mjx_ppo_ab (raw, then ours stacked and unstacked, no brax, 20 s of training each: at most 190 s,
 # for a call that starts with little device time left), mjx_ppo_graphs (mjx_ppo_ab's raw and stacked rows
-# with CUDA graphs over while loops and conditionals, $WHILE_GRAPHS), loop_ops (loop_ops.py: the ops a step of
+# with CUDA graphs over while loops and conditionals, $WHILE_GRAPHS), mjx_ppo_hopper (raw, ours and brax
+# on the brax adapter's hopper, the model's solver, 4096 lanes: the contact-rich family), loop_ops (loop_ops.py: the ops a step of
 # the rollout and of raw holds on this backend, compiles only); output under $OUT.
-# `mjx_ppo_ab mjx_ppo_32k` (the next call, RESULTS' session 16), `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop`
-# and `mjx_ppo_u40 mjx_ppo_graphs learn` fit one call each.
+# `mjx_ppo_hopper mjx_ppo_ab` (the next call, RESULTS' session 18), `mjx_ppo_32k mjx_ppo_graphs`,
+# `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 mjx_ppo_graphs learn` fit one call each.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
@@ -57,6 +58,9 @@ for part in "$@"; do
         --skip raw --out "$OUT/u40_stacked" ;;
     mjx_ppo_32k) timeout 300 python3 benchmarks/bench_mjx.py $CAPPED --lanes 32768 --ppo-lanes 32768 \
         --brax-timesteps 30000000 --time-budget 40 --ours-stack on --out "$OUT/capped_32k" ;;
+    mjx_ppo_hopper) timeout 330 python3 benchmarks/bench_mjx.py --families hopper --lanes 4096 --steps 200 \
+        --ppo-env hopper --n-tasks 16 --ppo-lanes 4096 --horizon 200 --threshold 300 --time-budget 40 \
+        --brax-timesteps 4000000 --brax-evals 4 --out "$OUT/hopper" ;;
     mjx_ppo_graphs) XLA_FLAGS="$WHILE_GRAPHS" timeout 100 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 \
         --skip brax --ours-stack on --out "$OUT/graphs_stacked" ;;
     mjx_ppo_ab) timeout 100 python3 benchmarks/bench_mjx.py $CAPPED --time-budget 20 --skip brax --ours-stack on \
