@@ -19,8 +19,9 @@
 # with CUDA graphs over while loops and conditionals, $WHILE_GRAPHS), mjx_ppo_hopper (raw, ours and brax
 # on the brax adapter's hopper, the model's solver, 4096 lanes: the contact-rich family), loop_ops (loop_ops.py: the ops a step of
 # the rollout and of raw holds on this backend, compiles only); output under $OUT.
-# `mjx_ppo_hopper mjx_ppo_ab` (the next call, RESULTS' session 18), `mjx_ppo_32k mjx_ppo_graphs`,
-# `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop` and `mjx_ppo_u40 mjx_ppo_graphs learn` fit one call each.
+# The next calls (RESULTS' session 18), one device call each: `mjx_ppo_hopper mjx_ppo_ab`,
+# `mjx_ppo_32k mjx_ppo_graphs`, `mjx_ppo_u40 learn loop_ops`; `mjx_ppo_stacked mjx_ppo_32k mjx_ppo_loop`
+# also fits one.
 set -u
 OUT=${OUT:-/tmp/out}
 mkdir -p "$OUT"
