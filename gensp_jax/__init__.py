@@ -15,11 +15,14 @@ Public API (shapes in each docstring):
   `Context`, `RouterConfig`, `route`, `export_policy` (ONNX / StableHLO with parity checks).
 - scale-out (`gensp_jax.sharding`): `MeshConfig`, `make_layout` -> `Layout` (the `tasks x
   episodes` mesh, state shardings, `jit_init` / `jit_chunk`), `LaneSharding`.
+- errors (`gensp_jax.errors`): `ConfigError(field, message)` for bad input, `NonFiniteState`
+  for a train state or evaluation gone NaN.
 - sweeps in one program (`sweep_vmap`): `pad_family`, `flatten_demos`, `FlatDemos`,
   `SweepValues`, `make_flat_bc`, `make_sweep_chunk`, `unit_returns`, `EvalUnits`.
 """
 
 from gensp_jax.deploy import Context, RouterConfig, TaskPolicy, export_policy, route
+from gensp_jax.errors import ConfigError, NonFiniteState
 from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
 from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
 from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
@@ -41,5 +44,5 @@ __all__ = [
     "export_policy", "route",
     "LaneSharding", "Layout", "MeshConfig", "make_layout",
     "EvalUnits", "FlatDemos", "SweepValues", "flatten_demos", "make_flat_bc", "make_sweep_chunk",
-    "pad_family", "unit_returns",
+    "pad_family", "unit_returns", "ConfigError", "NonFiniteState",
 ]

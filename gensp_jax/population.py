@@ -8,11 +8,12 @@ specialists: parameters with a leading `[N]` axis; lane i uses params[i] and tas
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
 from gensp_jax.tasks.base import TaskFamily
 from gensp_jax.tasks.embodiment import concat_groups, task_slice
-from gensp_jax.train.base import Trainer, TrainState, strong_types
+from gensp_jax.train.base import Trainer, TrainState, strong_types, without_rollout
 
 POPULATIONS = ("generalist", "specialists")
 
@@ -86,11 +87,27 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
     return Trainer(init=init, update=update, act=act)
 
 
-def make_chunk(trainer: Trainer, length: int):
-    """`chunk(state, family) -> (state, metrics [length, ...])`: `length` updates in one scan.
+def _all_finite(tree) -> jax.Array:
+    flags = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+    return jnp.all(jnp.stack(flags)) if flags else jnp.ones((), bool)
+
+
+def member_finite(state: PopulationState) -> dict:
+    """`{"generalist": [] bool, "specialists": [N] bool}`: whose train state (less the carried
+    rollout's env states, which may hold anything after a termination) is free of NaN and inf."""
+    state = without_rollout(state)
+    return {"generalist": _all_finite(state.generalist),
+            "specialists": jax.vmap(_all_finite)(state.specialists)}
+
+
+def make_chunk(trainer: Trainer, length: int, finite=None):
+    """`chunk(state, family) -> (state, metrics)`: `length` updates in one scan, their metrics
+    stacked `[length, ...]`; with `finite` (e.g. `member_finite`), also `metrics["finite"] =
+    finite(state reached)`, so the host sees a diverged member at the chunk it diverged in.
     Jit it once (donating the state) and call it repeatedly from the host loop."""
 
     def chunk(state, family):
-        return jax.lax.scan(lambda s, _: trainer.update(s, family), state, None, length=length)
+        state, metrics = jax.lax.scan(lambda s, _: trainer.update(s, family), state, None, length=length)
+        return state, metrics if finite is None else {**metrics, "finite": finite(state)}
 
     return chunk

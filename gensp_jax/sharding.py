@@ -30,14 +30,11 @@ import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 
+from gensp_jax.errors import ConfigError
+
 AXES = ("tasks", "episodes")
 TASK_AXIS, EPISODE_AXIS = AXES
 
-
-def _config_error(field: str, message: str):
-    from gensp_jax.experiment.config import ConfigError  # experiment/config imports this module
-
-    return ConfigError(field, message)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,20 +65,20 @@ def mesh_config(values) -> MeshConfig:
     fields = {f.name for f in dataclasses.fields(MeshConfig)}
     for key in values:
         if key not in fields:
-            raise _config_error(f"mesh.{key}", f"unknown key; allowed: {', '.join(sorted(fields))}")
+            raise ConfigError(f"mesh.{key}", f"unknown key; allowed: {', '.join(sorted(fields))}")
     cfg = MeshConfig(**values)
     if not ((_int(cfg.devices) and cfg.devices > 0) or cfg.devices == "all"):
-        raise _config_error("mesh.devices", f"must be a positive integer or 'all', got {cfg.devices!r}")
+        raise ConfigError("mesh.devices", f"must be a positive integer or 'all', got {cfg.devices!r}")
     if not ((_int(cfg.tasks) and cfg.tasks > 0) or cfg.tasks == "auto"):
-        raise _config_error("mesh.tasks", f"must be a positive integer or 'auto', got {cfg.tasks!r}")
+        raise ConfigError("mesh.tasks", f"must be a positive integer or 'auto', got {cfg.tasks!r}")
     if not isinstance(cfg.distributed, bool):
-        raise _config_error("mesh.distributed", f"must be true or false, got {cfg.distributed!r}")
+        raise ConfigError("mesh.distributed", f"must be true or false, got {cfg.distributed!r}")
     for key in ("num_processes", "process_id"):
         v = getattr(cfg, key)
         if v is not None and not (_int(v) and v >= 0):
-            raise _config_error(f"mesh.{key}", f"must be null or an integer >= 0, got {v!r}")
+            raise ConfigError(f"mesh.{key}", f"must be null or an integer >= 0, got {v!r}")
     if cfg.coordinator_address is not None and not isinstance(cfg.coordinator_address, str):
-        raise _config_error("mesh.coordinator_address", f"must be null or 'host:port', got {cfg.coordinator_address!r}")
+        raise ConfigError("mesh.coordinator_address", f"must be null or 'host:port', got {cfg.coordinator_address!r}")
     return cfg
 
 
@@ -218,14 +215,14 @@ def make_layout(cfg: MeshConfig, n_tasks: int, devices=None) -> Layout:
     devices = list(jax.devices() if devices is None else devices)
     n = len(devices) if cfg.devices == "all" else cfg.devices
     if n > len(devices):
-        raise _config_error("mesh.devices", f"{n} devices asked for, {len(devices)} visible "
+        raise ConfigError("mesh.devices", f"{n} devices asked for, {len(devices)} visible "
                             f"({devices[0].platform}); use at most {len(devices)} or 'all'")
     tasks = math.gcd(n_tasks, n) if cfg.tasks == "auto" else cfg.tasks
     if n % tasks:
-        raise _config_error("mesh.tasks", f"{tasks} does not divide mesh.devices={n}; "
+        raise ConfigError("mesh.tasks", f"{tasks} does not divide mesh.devices={n}; "
                             f"allowed: a divisor of {n} or 'auto'")
     if n_tasks % tasks:
-        raise _config_error("mesh.tasks", f"{tasks} does not divide n_tasks={n_tasks} (the specialists "
+        raise ConfigError("mesh.tasks", f"{tasks} does not divide n_tasks={n_tasks} (the specialists "
                             f"are split over it); allowed: a common divisor of {n} and {n_tasks}, or 'auto'")
     auto = (jax.sharding.AxisType.Auto,) * len(AXES)
     mesh = jax.make_mesh((tasks, n // tasks), AXES, axis_types=auto, devices=devices[:n])
@@ -243,10 +240,10 @@ def check_divisible(layout: Layout, generalist_lanes: int, specialist_lanes: int
     n, e = layout.n_devices, layout.episodes
     hint = "or change mesh.devices / mesh.tasks"
     if generalist_lanes % n:
-        raise _config_error(field, f"the generalist's {generalist_lanes} episodes per update do not split over "
+        raise ConfigError(field, f"the generalist's {generalist_lanes} episodes per update do not split over "
                             f"the mesh's {n} devices; use a multiple of {n} episodes, {hint}")
     if specialist_lanes % e:
-        raise _config_error(field, f"each specialist's {specialist_lanes} episodes per update do not split over "
+        raise ConfigError(field, f"each specialist's {specialist_lanes} episodes per update do not split over "
                             f"the mesh's episodes axis of {e} devices (mesh {layout.tasks} tasks x {e} episodes); "
                             f"use a multiple of {e}, {hint}")
     if minibatches is None:
@@ -254,7 +251,7 @@ def check_divisible(layout: Layout, generalist_lanes: int, specialist_lanes: int
     for who, lanes, d in (("generalist", generalist_lanes, n), ("specialist", specialist_lanes, e)):
         size = horizon * lanes // minibatches
         if size % d:
-            raise _config_error("trainer.minibatches", f"{minibatches} minibatches give the {who} {size} samples each, "
+            raise ConfigError("trainer.minibatches", f"{minibatches} minibatches give the {who} {size} samples each, "
                                 f"which do not split over {d} devices; choose minibatches so that "
                                 f"horizon x episodes / minibatches is a multiple of {d}")
 

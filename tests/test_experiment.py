@@ -254,7 +254,7 @@ BAD = [
     (["run.program_cache_max_mb=0"], "run.program_cache_max_mb: must be a positive integer"),
     (["trainer=ppo", "trainer.unroll_length=4"], "trainer.unroll_length: 4 must be 0 (whole episodes) or divide "
                                                   "the horizon 6"),
-    (["trainer=ppo", "trainer.unroll_length=-2"], "trainer.unroll_length: must be an integer >= 0"),
+    (["trainer=ppo", "trainer.unroll_length=-2"], "trainer.unroll_length: must be >= 0, got -2"),
     (["family.n_tasks=3"], "run_dir:"),  # the finished run was N=5: a mismatched run is refused
 ]
 

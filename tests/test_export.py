@@ -19,7 +19,12 @@ float32 round-off of these small nets is ~1e-7. Discrete actions must match exac
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import itertools
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +34,7 @@ from omegaconf import OmegaConf
 
 from gensp_jax.deploy import export as ex
 from gensp_jax.deploy.task_policy import Context, TaskPolicy
-from gensp_jax.experiment import cli
+from gensp_jax.experiment import cli, rundir
 from gensp_jax.experiment.config import validate
 from gensp_jax.experiment.run import build
 from gensp_jax.policies.networks import CONTEXTS, HEADS
@@ -168,3 +173,205 @@ def test_task_policy_batched_unbatched_and_per_sample_act():
         policy.act(obs[0], Context(task_id=jnp.int32(fam.n_tasks), descriptor=fam.raw_descriptor[0]))
     with pytest.raises(ValueError, match="state: shape"):
         policy.act(np.zeros(exp.spec.env.obs_dim + 1), 0)
+
+
+# ----------------------------------------------------------------------------- the CLI's files
+
+# A finished run small enough to train in seconds (the lab family, 2 updates), hermetic caches.
+TINY_RUN = ["family.horizon=6", "trainer.updates=2", "run.chunk_updates=2", "run.checkpoint_every_chunks=1",
+            "eval.episodes=4", "run.progress=false", "run.plots=false", "budget.episodes_per_task=2",
+            "run.compilation_cache=null", "run.program_cache=null"]
+EXPORT_SCRIPT = os.path.join(os.path.dirname(sys.executable), "gensp-export")
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory):
+    from gensp_jax.experiment.run import train
+
+    run_dir = str(tmp_path_factory.mktemp("export_runs") / "lab")
+    cfg = OmegaConf.to_container(cli.compose(TINY_RUN + [f"run_dir={run_dir}"]), resolve=True)
+    assert train(validate(cfg), cfg, log=lambda *a: None)["status"] == "finished"
+    return run_dir
+
+
+def gensp_export(*args, no_backend=False):
+    """The console script in a fresh process: (exit status, stdout, stderr). `no_backend`: JAX
+    gets a platform that does not exist, so anything that loads the run or compiles dies with a
+    traceback (exit 1): the refusals must come before."""
+    cmd = [EXPORT_SCRIPT] if os.path.exists(EXPORT_SCRIPT) else [
+        sys.executable, "-c", "import sys; from gensp_jax.deploy.export import main; sys.argv[0] = 'gensp-export'; main()"]
+    env = dict(os.environ, **({"JAX_PLATFORMS": "no_such_platform"} if no_backend else {}))
+    p = subprocess.run(cmd + [str(a) for a in args], capture_output=True, text=True, env=env, timeout=600)
+    return p.returncode, p.stdout, p.stderr
+
+
+def tree(root):
+    """{path relative to root: sha256} of every file, and every directory as a key ending in /."""
+    out = {}
+    for d, dirs, files in os.walk(root):
+        for name in dirs:
+            out[os.path.relpath(os.path.join(d, name), root) + "/"] = None
+        for name in files:
+            with open(os.path.join(d, name), "rb") as f:
+                out[os.path.relpath(os.path.join(d, name), root)] = hashlib.sha256(f.read()).hexdigest()
+    return out
+
+
+def assert_refused(rc, out, err, flag, *fragments):
+    assert rc == cli.EXIT_BAD_INPUT, (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {flag}"), err
+    assert "Traceback" not in err and not out.strip(), (out, err)
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+_LO, _HI = ex.opset_range()
+_PLATFORM_LIST = ", ".join(ex.PLATFORMS)
+BAD_FLAGS = {  # case: (extra args given (run_dir, tmp), the flag the message names, fragments)
+    "tolerance_nan": (lambda r, t: ["--tolerance", "nan"], "--tolerance", "finite number > 0"),
+    "tolerance_inf": (lambda r, t: ["--tolerance", "inf"], "--tolerance", "finite number > 0"),
+    "tolerance_minus_inf": (lambda r, t: ["--tolerance=-inf"], "--tolerance", "finite number > 0"),
+    "tolerance_zero": (lambda r, t: ["--tolerance", "0"], "--tolerance", "finite number > 0"),
+    "tolerance_negative": (lambda r, t: ["--tolerance=-1e-5"], "--tolerance", "finite number > 0"),
+    "opset_below": (lambda r, t: ["--opset", _LO - 1], "--opset", f"{_LO}..{_HI}"),
+    "opset_above": (lambda r, t: ["--opset", _HI + 1], "--opset", f"{_LO}..{_HI}"),
+    "platforms_unknown": (lambda r, t: ["--platforms", "cpu,gpu"], "--platforms", "'gpu'", _PLATFORM_LIST),
+    "platforms_empty_entry": (lambda r, t: ["--platforms", "cpu,,cuda"], "--platforms", _PLATFORM_LIST),
+    "out_is_a_file": (lambda r, t: ["--out", os.path.join(r, "config.json")], "--out", "not a directory"),
+    "out_below_a_file": (lambda r, t: ["--out", os.path.join(r, "config.json", "export")], "--out",
+                         "not a directory"),
+    "out_name_too_long": (lambda r, t: ["--out", os.path.join(t, "new", "x" * 300)], "--out", "300 bytes"),
+    "out_path_too_long": (lambda r, t: ["--out", os.path.join(t, *["y" * 200] * 21)], "--out", "too long"),
+    "out_empty": (lambda r, t: ["--out", ""], "--out", "empty"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_FLAGS))
+def test_cli_refuses_bad_flags_and_out_before_loading(case, finished_run, tmp_path):
+    """One line naming the flag and what it accepts, exit status 2, before the run is loaded or
+    anything compiled (JAX has no backend in that process), nothing created anywhere."""
+    args, flag, *fragments = BAD_FLAGS[case]
+    before_run, before_tmp = tree(finished_run), tree(tmp_path)
+    rc, out, err = gensp_export(finished_run, "--policy", "generalist", *args(finished_run, str(tmp_path)),
+                                no_backend=True)
+    assert_refused(rc, out, err, flag, *fragments)
+    assert tree(finished_run) == before_run and tree(tmp_path) == before_tmp
+
+
+def test_cli_refuses_an_unwritable_out(finished_run, tmp_path):
+    """A directory the process cannot create files in (probed: root passes permission bits, so
+    this uses sysfs, where even root cannot create files), or create a directory in."""
+    if not os.path.isdir("/sys"):
+        pytest.skip("no /sys")
+    try:
+        os.close(os.open("/sys/.gensp_probe", os.O_CREAT | os.O_WRONLY))
+        os.unlink("/sys/.gensp_probe")
+        pytest.skip("/sys is writable here")
+    except OSError:
+        pass
+    for out in ("/sys", "/sys/gensp_export_new/sub"):
+        rc, stdout, err = gensp_export(finished_run, "--policy", "generalist", "--out", out, no_backend=True)
+        assert_refused(rc, stdout, err, "--out", "cannot create", "/sys")
+    assert not os.path.exists("/sys/gensp_export_new")
+
+
+def test_cli_existing_artifacts_refused_unless_force(finished_run, tmp_path):
+    """An export over existing files is refused before loading (each file of the requested
+    formats' set is checked: the metadata JSON too), the files unchanged; --force replaces them
+    atomically (no temp files left)."""
+    out = tmp_path / "exp"
+    plat = jax.export.default_export_platform()
+    rc, stdout, err = gensp_export(finished_run, "--policy", "generalist", "--platforms", plat, "--out", out)
+    assert rc == 0, err
+    names = ex.artifact_names("generalist")
+    assert sorted(os.listdir(out)) == sorted(names)
+    before = tree(out)
+    for fmt, first in (("all", "policy_generalist.onnx"), ("stablehlo", "policy_generalist.stablehlo"),
+                       ("onnx", "policy_generalist.onnx")):
+        rc, stdout, err = gensp_export(finished_run, "--policy", "generalist", "--format", fmt, "--out", out,
+                                       no_backend=True)
+        assert_refused(rc, stdout, err, "--out", str(out / first), "--force")
+        assert tree(out) == before
+    os.remove(out / "policy_generalist.onnx")  # only the JSON of the set left: still refused
+    rc, stdout, err = gensp_export(finished_run, "--policy", "generalist", "--format", "onnx", "--out", out,
+                                   no_backend=True)
+    assert_refused(rc, stdout, err, "--out", "policy_generalist.json", "--force")
+
+    (out / "policy_generalist.stablehlo").write_bytes(b"junk")
+    (out / "policy_generalist.json").write_text("{}")
+    rc, stdout, err = gensp_export(finished_run, "--policy", "generalist", "--format", "stablehlo",
+                                   "--platforms", plat, "--out", out, "--force")
+    assert rc == 0, err
+    assert sorted(os.listdir(out)) == sorted(["policy_generalist.stablehlo", "policy_generalist.json"])
+    exported, meta = ex.load_stablehlo(str(out / "policy_generalist.stablehlo"))
+    assert list(meta["artifacts"]) == ["stablehlo"] and exported.platforms == (plat,)
+
+    os.remove(out / "policy_generalist.json")
+    os.mkdir(out / "policy_generalist.json")  # not a file: refused even with --force
+    rc, stdout, err = gensp_export(finished_run, "--policy", "generalist", "--format", "stablehlo",
+                                   "--out", out, "--force", no_backend=True)
+    assert_refused(rc, stdout, err, "--out", "policy_generalist.json", "not a file")
+
+
+def test_failed_export_leaves_no_files_or_directories(finished_run, tmp_path, monkeypatch, capsys):
+    """A parity failure (exit 4) creates nothing; a write failure (disk full on the second
+    file) is one line `error: <file>: <reason>`, exit 2, and leaves neither temp files nor the
+    directories it created."""
+    out = tmp_path / "new" / "a" / "b"
+    args = [finished_run, "--policy", "generalist", "--format", "stablehlo", "--out", str(out),
+            "--platforms", jax.export.default_export_platform()]
+    monkeypatch.setattr(ex, "stablehlo_parity", lambda *a: {"ok": False, "batch_sizes": [256]})
+    with pytest.raises(SystemExit) as e:
+        ex.main(args)
+    assert e.value.code == ex.EXIT_PARITY and not os.path.exists(tmp_path / "new")
+    monkeypatch.undo()
+
+    real, calls = rundir._write_bytes, []
+
+    def disk_full(fd, data):
+        calls.append(len(data))
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(fd, data)
+
+    monkeypatch.setattr(rundir, "_write_bytes", disk_full)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        ex.main(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == cli.EXIT_BAD_INPUT and len(calls) == 2
+    assert err == [f"error: {out / 'policy_generalist.json'}: {os.strerror(errno.ENOSPC)}"]
+    assert os.listdir(tmp_path) == []
+
+
+def test_write_artifacts_atomic_over_existing_files(tmp_path, monkeypatch):
+    """With force, a failed write leaves the old files as they were and no temp files; a
+    successful one replaces them, metadata last, with the umask's permissions."""
+    (tmp_path / "a.bin").write_bytes(b"old a")
+    (tmp_path / "a.json").write_bytes(b"old json")
+    with pytest.raises(ex.ConfigError, match="a.bin exists; pass --force"):
+        ex.check_out(str(tmp_path), ["a.bin", "a.json"])
+    ex.check_out(str(tmp_path), ["a.bin", "a.json"], force=True)
+    with pytest.raises(FileExistsError):
+        rundir.write_files(str(tmp_path), {"a.bin": b"new a", "a.json": b"new json"}, overwrite=False)
+    order = []
+    real_replace = os.replace
+
+    def replace(src, dst):
+        order.append(os.path.basename(dst))
+        if dst.endswith(".json"):
+            raise OSError(errno.EIO, os.strerror(errno.EIO))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(ex.os, "replace", replace)
+    with pytest.raises(OSError) as e:
+        rundir.write_files(str(tmp_path), {"a.bin": b"new a", "a.json": b"new json"}, overwrite=True)
+    monkeypatch.undo()
+    assert e.value.filename == str(tmp_path / "a.json") and order == ["a.bin", "a.json"]
+    assert sorted(os.listdir(tmp_path)) == ["a.bin", "a.json"]  # no temp file left
+    rundir.write_files(str(tmp_path), {"a.bin": b"new a", "a.json": b"new json"}, overwrite=True)
+    assert (tmp_path / "a.bin").read_bytes() == b"new a" and (tmp_path / "a.json").read_bytes() == b"new json"
+    mask = os.umask(0)
+    os.umask(mask)
+    assert os.stat(tmp_path / "a.json").st_mode & 0o777 == 0o666 & ~mask

@@ -83,8 +83,8 @@ def test_broken_entry_falls_back_to_tracing(tmp_path):
     program = ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS))
     assert program.status.startswith("error: ")
     assert leaves_equal(run_twice(program), reference)
-    # A missing .tree beside a .bin is a miss, not an error.
-    os.remove(path[:-4] + ".tree")
+    # A missing .json beside a .bin is a miss, not an error.
+    os.remove(path[:-4] + ".json")
     assert ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS)).status == "miss"
 
 
@@ -105,12 +105,63 @@ def test_cap_evicts_the_least_recently_used_and_keeps_the_new_entry(tmp_path):
 
     cap = None
     assert [store(a, when) for a, when in zip(programs[:3], (100, 200, 300))] == ["miss"] * 3
-    sizes = [os.path.getsize(base(a) + ".bin") + os.path.getsize(base(a) + ".tree") for a in programs[:3]]
+    sizes = [os.path.getsize(base(a) + ".bin") + os.path.getsize(base(a) + ".json") for a in programs[:3]]
     cap = sizes[1] + sizes[2] + max(sizes) // 2  # room for two entries of these, not three
     assert store(programs[0], 400) == "hit"  # the oldest entry used again: now the newest
     assert store(programs[3], 500) == "miss"  # stored, then the least recently used evicted
-    assert kept() == [0, 3] and len(glob.glob(os.path.join(d, "*.tree"))) == 2
+    assert kept() == [0, 3] and len(glob.glob(os.path.join(d, "*.json"))) == 2
     # An entry larger than the cap alone still stays: the run that stored it uses it.
     cap = 1
     assert store(programs[1], 600) == "miss"
     assert kept() == [1]
+
+
+def test_planted_entries_never_run_code(tmp_path):
+    """An entry is data: a pickle payload where the old format kept its `.tree`, and a `.json`
+    naming a callable outside the trusted packages, both planted under the real key, never run
+    (the first is never opened, the second is refused) and the program still computes the same."""
+    reference = run_twice(compile_plain(step, (fresh_state(), XS)))
+    cache = ProgramCache(str(tmp_path), {})
+    cache.compile("step", step, (fresh_state(), XS))
+    base = os.path.join(str(tmp_path), cache.key("step", (fresh_state(), XS)))
+    marker = tmp_path / "payload_ran"
+
+    class Payload:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    import json
+    import pickle
+
+    with open(base + ".tree", "wb") as f:
+        pickle.dump(Payload(), f)
+    assert ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS)).status == "hit"
+    with open(base + ".json") as f:
+        entry = json.load(f)
+    entry["tree"] = ["posix:system", f"touch {marker}", []]
+    with open(base + ".json", "w") as f:
+        json.dump(entry, f)
+    program = ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS))
+    assert program.status.startswith("error: ") and "untrusted type" in program.status
+    assert leaves_equal(run_twice(program), reference)
+    assert not marker.exists()
+
+
+def test_tree_json_round_trip_of_train_states(scalar_spec):
+    """Every node type of a real population state (flax dataclasses, optax named tuples, dicts,
+    None) survives `tree_to_json` -> JSON text -> `tree_from_json`."""
+    import json
+
+    from gensp_jax.experiment.programs import tree_from_json, tree_to_json
+    from gensp_jax.policies.networks import PolicyConfig
+    from gensp_jax.population import make_population
+    from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
+
+    env, n = scalar_spec.env, scalar_spec.train.n_tasks
+    policy = PolicyConfig()
+    make = lambda specialist, episodes: make_diffrollout(DiffRolloutConfig(updates=2), env,
+                                                         policy.build(env.act_dim, n, specialist=specialist), episodes)
+    trainer = make_population(make(False, 8), make(True, 2))
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), scalar_spec.train)
+    tree = jax.tree.structure(state)
+    assert tree_from_json(json.loads(json.dumps(tree_to_json(tree)))) == tree

@@ -315,3 +315,24 @@ def test_training_approaches_the_riccati_optimum():
         regret = (J - J_hat) / np.abs(J)
         assert np.all(regret < 0.03), regret
         assert np.all(J_hat <= J + 4 * se), (J_hat, J, se)
+
+
+def test_global_norm_clip_survives_an_overflowing_norm():
+    """Finite gradients whose squared norm overflows float32 (an unstable task's first
+    rollouts): clipped to norm max_norm along their own direction (float64 reference), where
+    optax's clip zeroes them; a step with a representable norm is optax's to the bit."""
+    import optax
+
+    from gensp_jax.train.base import clip_by_global_norm
+
+    big = {"a": jnp.array([1e20, -2e20, 3.0], jnp.float32), "b": jnp.array([[4e19]], jnp.float32)}
+    out, _ = clip_by_global_norm(0.5).update(big, optax.EmptyState())
+    flat = np.concatenate([np.asarray(x, np.float64).ravel() for x in jax.tree.leaves(big)])
+    want = 0.5 * flat / np.linalg.norm(flat)
+    np.testing.assert_allclose(np.concatenate([np.asarray(x).ravel() for x in jax.tree.leaves(out)]), want,
+                               rtol=1e-6)
+    assert not np.any(np.concatenate([np.asarray(x).ravel() for x in
+                                      jax.tree.leaves(optax.clip_by_global_norm(0.5).update(big, None)[0])]))
+    small = {"a": jnp.array([0.3, -2.0, 3.0]), "b": jnp.array([[4.0]])}
+    ours, theirs = clip_by_global_norm(1.0).update(small, None)[0], optax.clip_by_global_norm(1.0).update(small, None)[0]
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(ours), jax.tree.leaves(theirs)))

@@ -18,13 +18,15 @@ quantile over tasks (and the regret of the mean where an exact oracle exists).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 
 import numpy as np
 
-from gensp_jax.experiment.config import ConfigError, config_diff, training_identity
+from gensp_jax.errors import ConfigError
+from gensp_jax.experiment.config import config_diff, training_identity
 
 POPULATIONS = ("generalist", "specialists")
 STATISTICS = ("mean", "worst", "q10")
@@ -282,18 +284,10 @@ def task_set(exp, G: dict, split: str, episodes: int, eval_seed: int) -> TaskSet
 def check_same_tasks(configs: list[dict], names: list[str]) -> None:
     """Every run must have been trained on the same family (the same tasks get evaluated)."""
     for cfg, name in zip(configs[1:], names[1:]):
-        diff = config_diff({"family": configs[0]["family"]}, {"family": cfg["family"]})
+        diff = config_diff({"family": configs[0].get("family")}, {"family": cfg.get("family")})
         if diff:
             raise ConfigError("run_dir", f"{name} and {names[0]} were trained on different families "
                               f"(differ in: {', '.join(diff)}); gensp-compare evaluates all runs on the same tasks")
-
-
-def read_config(run_dir: str) -> dict:
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
-        raise ConfigError("run_dir", f"{run_dir} holds no run (no config.json)")
-    with open(path) as f:
-        return json.load(f)
 
 
 def evaluate_runs(run_dirs: list[str], split: str = "train", episodes: int | None = None,
@@ -301,19 +295,31 @@ def evaluate_runs(run_dirs: list[str], split: str = "train", episodes: int | Non
     """Restore every run's latest checkpoint (the `gensp-eval` path) and evaluate it on the same
     tasks with the same key. Defaults (episodes, key) come from the first run's config. Returns
     the TaskSet, the evaluations and the restored (Experiment, state) pairs."""
-    from gensp_jax.experiment.run import population_returns, restore_run
+    from gensp_jax.experiment import memory
+    from gensp_jax.experiment.run import population_returns, read_config, restore_run, split_family
+    from gensp_jax.oracles import is_linear
 
     if not run_dirs:
         raise ConfigError("run_dir", "give at least one run directory")
     names = unique_names(run_dirs)
-    configs = [read_config(d) for d in run_dirs]  # every input checked before anything is built
+    configs = []
+    for d in run_dirs:  # every input checked before anything is built
+        config = read_config(d) if os.path.isdir(d) else None
+        if config is None:
+            raise ConfigError("run_dir", f"{d} holds no run (no config.json)")
+        configs.append(config)
     check_same_tasks(configs, names)
-    first = configs[0].get("eval", {})
-    episodes = int(first.get("episodes", 4096)) if episodes is None else episodes
-    eval_seed = int(first.get("seed", 1234)) if eval_seed is None else eval_seed
+    first = configs[0].get("eval") if isinstance(configs[0].get("eval"), dict) else {}
+    episodes = first.get("episodes", 4096) if episodes is None else episodes
+    eval_seed = first.get("seed", 1234) if eval_seed is None else eval_seed
+    for field, v in (("eval.episodes", episodes), ("eval.seed", eval_seed)):
+        if not isinstance(v, int) or isinstance(v, bool) or v < (2 if field == "eval.episodes" else 0):
+            raise ConfigError(field, f"{names[0]}'s config holds {v!r}; give --episodes (an integer > 1)")
     ts, runs, restored = None, [], []
     for run_dir, name in zip(run_dirs, names):
         exp, state, step, config = restore_run(run_dir)
+        memory.check_evaluation("--episodes", exp.spec, split_family(exp, split), episodes, is_linear(exp.spec),
+                                exp.cfg.policy)
         G = population_returns(exp, state, split, episodes, eval_seed)
         if ts is None:
             ts = task_set(exp, G, split, episodes, eval_seed)
@@ -446,26 +452,35 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
     the training split), write `compare.json` and plots to `out_dir` and each run's
     `deployment.json` into its run directory. Returns (report, {run name: plan})."""
     from gensp_jax.deploy.router import load_router_config
+    from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, write_text
 
     router_cfg = load_router_config(list(deploy_overrides), deploy_config)  # bad input before any work
     confidence = router_cfg.confidence if confidence is None else confidence
     router_cfg = dataclasses.replace(router_cfg, confidence=confidence)
-    ts, runs, restored = evaluate_runs(run_dirs, split, episodes)
-    report, est = compare(ts, runs, n_boot, confidence, seed)
-    plans = {}
-    if split == "train":
-        for run, (exp, _) in zip(runs, restored):
-            plans[run.name] = plan_run(ts, run, est, np.asarray(exp.spec.train.descriptor), router_cfg)
-            with open(os.path.join(run.run_dir, "deployment.json"), "w") as f:
-                json.dump(plans[run.name], f, indent=1)
-        report["deployment"] = {name: {"plan": p["plan"], "summary": p["summary"]} for name, p in plans.items()}
-    out_dir = out_dir or os.path.join(run_dirs[0], "compare")
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "compare.json"), "w") as f:
-        json.dump(report, f, indent=1)
-    if plots:
-        plot_per_task(os.path.join(out_dir, "per_task.png"), report)
-        plot_summary(os.path.join(out_dir, "summary.png"), report)
+    out_dir = out_dir or os.path.join(run_dirs[0] if run_dirs else ".", "compare")
+    check_writable(out_dir, "--out")
+    writes_plans = split == "train"  # each run's deployment.json
+    for d in run_dirs if writes_plans else ():
+        why = can_write(d) if os.path.isdir(d) else None
+        if why is not None:
+            raise ConfigError("run_dir", f"cannot write deployment.json in {d}: {why}")
+    with contextlib.ExitStack() as held:  # no run is trained or evaluated while it is compared
+        for d in sorted({os.path.abspath(d) for d in run_dirs if os.path.isdir(d)}) if writes_plans else ():
+            held.enter_context(RunLock(d))
+        ts, runs, restored = evaluate_runs(run_dirs, split, episodes)
+        report, est = compare(ts, runs, n_boot, confidence, seed)
+        plans = {}
+        if writes_plans:
+            for run, (exp, _) in zip(runs, restored):
+                plans[run.name] = plan_run(ts, run, est, np.asarray(exp.spec.train.descriptor), router_cfg)
+            for run in runs:
+                write_text(os.path.join(run.run_dir, "deployment.json"), json.dumps(plans[run.name], indent=1))
+            report["deployment"] = {name: {"plan": p["plan"], "summary": p["summary"]} for name, p in plans.items()}
+    with created_dirs(out_dir):
+        write_text(os.path.join(out_dir, "compare.json"), json.dumps(report, indent=1))
+        if plots:
+            plot_per_task(os.path.join(out_dir, "per_task.png"), report)
+            plot_summary(os.path.join(out_dir, "summary.png"), report)
     return report, plans
 
 
@@ -475,7 +490,7 @@ def main(argv: list[str] | None = None) -> None:
     import argparse
     import sys
 
-    from gensp_jax.experiment.cli import fail
+    from gensp_jax.experiment.cli import fail, guarded
     from gensp_jax.experiment.config import SPLITS
 
     parser = argparse.ArgumentParser(prog="gensp-compare", description=main.__doc__)
@@ -496,11 +511,8 @@ def main(argv: list[str] | None = None) -> None:
             fail(f"{name}: must be an integer > 1, got {v}")
     if args.confidence is not None and not 0.0 < args.confidence < 1.0:
         fail(f"--confidence: must be in (0, 1), got {args.confidence}")
-    try:
-        report, plans = run_compare(run_dirs, args.out, args.split, args.episodes, args.bootstrap,
-                                    args.confidence, args.seed, overrides, args.deploy_config, not args.no_plots)
-    except ConfigError as e:
-        fail(str(e))
+    report, plans = guarded(run_compare)(run_dirs, args.out, args.split, args.episodes, args.bootstrap,
+                                         args.confidence, args.seed, overrides, args.deploy_config, not args.no_plots)
     print(format_table(report, plans))
     out = args.out or os.path.join(run_dirs[0], "compare")
     print(f"wrote {os.path.join(out, 'compare.json')}" + ("" if args.no_plots else ", per_task.png, summary.png"))

@@ -12,6 +12,13 @@ and return `action [B, act_dim] float32` (`[B] int32` for discrete actions); B i
 `policy_<kind>.json` beside them records the layout, normalization constants, routing and the
 parity check (max error against JAX, the tolerance, the inputs' sizes).
 
+Writing: every file is staged as a hidden temp file in the output directory and `os.replace`d
+into place once all are staged (the metadata JSON last), so a reader never sees a half-written
+artifact; existing artifacts are refused unless `--force`; output directories that did not
+exist are created only once the graphs have passed their checks, and removed again if writing
+fails. Bad flags, an unusable `--out` and existing artifacts are refused before the run is
+loaded or anything compiled: one line `error: ...`, exit status 2.
+
 jax2onnx is installed without its declared dependencies (`pip install --no-deps
 jax2onnx==0.17.1`): its metadata pins orbax-checkpoint<0.11.37, which conflicts with ours, while
 at run time it needs only onnx, onnx-ir and onnxruntime (our `export` extra).
@@ -23,6 +30,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import sys
 
@@ -31,12 +39,21 @@ import jax.numpy as jnp
 import numpy as np
 
 from gensp_jax.deploy.task_policy import POLICIES, TaskPolicy
-from gensp_jax.experiment.config import ConfigError
+from gensp_jax.errors import ConfigError
+from gensp_jax.experiment.rundir import check_writable, path_limits, temp_path, write_files
 
 FORMATS = ("onnx", "stablehlo")
 INPUT_NAMES = ("obs", "task_id", "descriptor")
 OUTPUT_NAMES = ("action",)
 DEFAULT_OPSET = 21
+# ONNX opsets jax2onnx 0.17.1 converts our policies to (found by converting every policy
+# architecture of tests/test_export.py at each opset and running it in onnxruntime): below 13
+# its graphs are invalid (opset 13's Squeeze with the axes as an input; lower still, Einsum,
+# Slice, Less and Cast nodes that opset lacks); 13 and up all agree with JAX. The highest is the
+# installed onnx package's `onnx.defs.onnx_opset_version()` (28 for onnx 1.23, which onnxruntime
+# 1.32 also runs; 29 it refuses); see `opset_range()`.
+MIN_OPSET = 13
+PLATFORMS = ("cpu", "cuda", "rocm", "tpu")  # what jax.export lowers for
 DEFAULT_PLATFORMS = ("cpu", "cuda")
 TOLERANCE = 1e-5
 EXIT_PARITY = 4
@@ -149,12 +166,26 @@ def onnx_parity(model, inputs, reference, tolerance: float) -> dict:
                         [len(inputs[0]), 1])
 
 
-def write_onnx(model, path: str, metadata: dict) -> None:
-    import onnx
-
+def onnx_bytes(model, metadata: dict) -> bytes:
+    """The serialized model with `metadata` as `metadata_props["gensp_jax"]` (added to `model`)."""
     entry = model.metadata_props.add()
     entry.key, entry.value = "gensp_jax", json.dumps(metadata)
-    onnx.save_model(model, path)
+    return model.SerializeToString()
+
+
+def write_onnx(model, path: str, metadata: dict, force: bool = True) -> None:
+    """`model` with `metadata` to `path`, atomically (temp file + rename)."""
+    write_files(os.path.dirname(path) or ".", {os.path.basename(path): onnx_bytes(model, metadata)}, overwrite=force)
+
+
+def opset_range() -> tuple[int, int | None]:
+    """(lowest, highest) ONNX opset `--opset` accepts: MIN_OPSET (jax2onnx 0.17.1) and the
+    installed onnx package's newest (None when onnx is not installed)."""
+    try:
+        from onnx.defs import onnx_opset_version
+    except ImportError:
+        return MIN_OPSET, None
+    return MIN_OPSET, int(onnx_opset_version())
 
 
 # ----------------------------------------------------------------------------- StableHLO
@@ -210,21 +241,32 @@ def merge_parity(results: list[dict], batches: list[int]) -> dict:
 # ----------------------------------------------------------------------------- both
 
 
+def artifact_names(kind: str, formats=FORMATS) -> list[str]:
+    """The files `export_policy` writes for a policy of `kind` and `formats`, metadata last."""
+    return [f"policy_{kind}.{f}" for f in FORMATS if f in formats] + [f"policy_{kind}.json"]
+
+
 def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int = DEFAULT_OPSET,
                   platforms=DEFAULT_PLATFORMS, tolerance: float = TOLERANCE, batch: int = 256,
-                  seed: int = 0, source: dict | None = None) -> dict:
+                  seed: int = 0, source: dict | None = None, force: bool = False) -> dict:
     """Write `policy_<kind>.{onnx,stablehlo,json}` into `out_dir` after checking each graph on
-    random inputs (batches of `batch` and 1). Raises `ParityError` (nothing written) on a
-    disagreement. Returns the metadata written to the JSON."""
+    random inputs (batches of `batch` and 1). Returns the metadata written to the JSON.
+
+    Before anything is compiled, `check_out` refuses (ConfigError) an unusable `out_dir` and,
+    unless `force`, any of these files that already exists. Raises `ParityError` on a
+    disagreement and OSError (its filename the artifact's) when writing fails; either way
+    nothing is written and directories this call would have created are not left behind."""
     for f in formats:
         if f not in FORMATS:
             raise ConfigError("--format", f"unknown {f!r}; allowed: {', '.join(FORMATS)}, all")
+    names = artifact_names(policy.kind, formats)
+    check_out(out_dir, names, force)
     from gensp_jax.deploy.task_policy import _apply
 
     inputs = random_inputs(policy, jax.random.PRNGKey(seed), batch)
     reference = np.asarray(_apply(policy, *inputs))  # what TaskPolicy.act computes
     meta = {**policy.metadata(), "source": source or {}, "artifacts": {}}
-    files = {}
+    blobs = {}
     if "onnx" in formats:
         model = to_onnx(policy, opset)
         result = check("onnx", onnx_parity(model, inputs, reference, tolerance))
@@ -232,7 +274,8 @@ def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int 
                                      "converter": f"jax2onnx {_version('jax2onnx')}",
                                      "checked_with": f"onnxruntime {_version('onnxruntime')}",
                                      "parity": result}
-        files["onnx"] = model
+        blobs[meta["artifacts"]["onnx"]["file"]] = onnx_bytes(
+            model, {k: v for k, v in meta.items() if k != "artifacts"})
     if "stablehlo" in formats:
         exported = to_stablehlo(policy, platforms)
         blob = exported.serialize()
@@ -241,17 +284,37 @@ def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int 
                                           "jax": jax.__version__, "parity": result,
                                           "load": "jax.jit(jax.export.deserialize(bytearray(open(f, 'rb')"
                                                   ".read())).call)(obs, task_id, descriptor)"}
-        files["stablehlo"] = blob
-    os.makedirs(out_dir, exist_ok=True)
-    if "onnx" in files:
-        write_onnx(files["onnx"], os.path.join(out_dir, meta["artifacts"]["onnx"]["file"]),
-                   {k: v for k, v in meta.items() if k != "artifacts"})
-    if "stablehlo" in files:
-        with open(os.path.join(out_dir, meta["artifacts"]["stablehlo"]["file"]), "wb") as f:
-            f.write(files["stablehlo"])
-    with open(os.path.join(out_dir, f"policy_{policy.kind}.json"), "w") as f:
-        json.dump(meta, f, indent=1)
+        blobs[meta["artifacts"]["stablehlo"]["file"]] = bytes(blob)
+    blobs[f"policy_{policy.kind}.json"] = json.dumps(meta, indent=1).encode()
+    assert list(blobs) == names, (list(blobs), names)
+    write_files(out_dir, blobs, overwrite=force)
     return meta
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def check_out(out_dir: str, names: list[str], force: bool = False) -> None:
+    """Refuse (ConfigError naming --out or the file) an output directory the artifacts `names`
+    cannot be written into, before anything is compiled (`rundir.check_writable`: a file at or
+    above `out_dir`, a name or path longer than the file system allows, a directory this
+    process cannot create files in, or create); the temp files' paths too long; and, unless
+    `force`, any of `names` that already exists (a directory there is refused even with
+    `force`)."""
+    check_writable(out_dir, "--out")
+    path = os.path.abspath(out_dir)
+    _, path_max = path_limits(path)
+    longest = max(len(os.fsencode(temp_path(os.path.join(path, n))))
+                  for n in list(names) or artifact_names("specialists"))
+    if longest >= path_max:
+        raise ConfigError("--out", f"{out_dir[:60]}...: too long (its files' paths would be {longest} bytes; this "
+                          f"file system allows {path_max - 1})")
+    for n in names if os.path.isdir(path) else ():
+        target = os.path.join(path, n)
+        if os.path.lexists(target) and not os.path.isfile(target):
+            raise ConfigError("--out", f"{target} exists and is not a file")
+        if os.path.lexists(target) and not force:
+            raise ConfigError("--out", f"{target} exists; pass --force to overwrite it")
 
 
 def _version(package: str) -> str:
@@ -263,38 +326,104 @@ def _version(package: str) -> str:
 # ----------------------------------------------------------------------------- CLI
 
 
+def _expected_kind(run_dir: str, policy: str) -> str | None:
+    """The kind `TaskPolicy.load(run_dir, policy)` will give, from the flags and deployment.json
+    alone (no restore); None where that file cannot tell (the load then reports it)."""
+    if policy != "deployed":
+        return policy
+    from gensp_jax.deploy.task_policy import read_deployment
+
+    try:
+        mask = np.asarray(read_deployment(run_dir)["use_specialist"], bool)
+    except ConfigError:
+        raise
+    except (ValueError, KeyError, TypeError, OSError):
+        return None
+    if mask.ndim != 1 or not mask.size:
+        return None
+    return "specialists" if mask.all() else ("hybrid" if mask.any() else "generalist")
+
+
+def check_flags(tolerance: float, opset: int, platforms: str, formats) -> tuple[str, ...]:
+    """Refuse (ConfigError naming the flag and what it accepts) a tolerance that is not a finite
+    number > 0, an opset outside `opset_range()`, platforms jax.export does not lower for.
+    Returns the platforms as a tuple (duplicates dropped)."""
+    if not (math.isfinite(tolerance) and tolerance > 0):
+        raise ConfigError("--tolerance", f"must be a finite number > 0, got {tolerance!r}")
+    lo, hi = opset_range()
+    import importlib.util
+
+    if "onnx" in formats and (hi is None or importlib.util.find_spec("jax2onnx") is None):
+        raise ConfigError("--format", "onnx needs jax2onnx: pip install 'gensp_jax[export]' and "
+                          "pip install --no-deps 'jax2onnx==0.17.1'")
+    if opset < lo or (hi is not None and opset > hi):
+        allowed = f"{lo}..{hi} (jax2onnx 0.17.1, onnx {_version('onnx')})" if hi is not None else f">= {lo}"
+        raise ConfigError("--opset", f"must be within {allowed}, got {opset}")
+    names = [p.strip() for p in platforms.split(",")]
+    allowed = f"allowed: a comma-separated list of {', '.join(PLATFORMS)}"
+    if "" in names:
+        raise ConfigError("--platforms", f"{platforms!r} has an empty entry; {allowed}")
+    bad = [p for p in names if p not in PLATFORMS]
+    if bad:
+        raise ConfigError("--platforms", f"unknown {', '.join(map(repr, bad))}; {allowed}")
+    return tuple(dict.fromkeys(names))
+
+
 def main(argv: list[str] | None = None) -> None:
     """`gensp-export RUN_DIR [--format onnx|stablehlo|all] [--policy deployed|generalist|specialists]
-    [--out DIR] [--opset N] [--platforms cpu,cuda]`."""
+    [--out DIR] [--force] [--opset N] [--platforms cpu,cuda] [--tolerance T]`: write
+    DIR/policy_<kind>.{onnx,stablehlo,json} (DIR default RUN_DIR/export).
+
+    Checked before the run is loaded or anything compiled (each refusal: one line `error: ...`
+    on stderr, exit status 2, nothing written): the flags' values; --out (not an existing file,
+    no name or path longer than the file system allows, a directory this process can create
+    files in, or create); the files to write (refused if any exists, unless --force). Missing
+    directories of --out are created only when the checked graphs are written, and removed
+    again if that fails. Every file is written to a temp file beside it and renamed into place,
+    the metadata JSON last. Exit status: 0 written; 2 bad input, an unusable --out, existing
+    files without --force, or a write error (`error: PATH: reason`, temp files removed); 4 an
+    exported graph disagrees with the JAX policy beyond --tolerance (nothing written)."""
     from gensp_jax.experiment.cli import fail
 
-    parser = argparse.ArgumentParser(prog="gensp-export", description=main.__doc__)
+    lo, hi = opset_range()
+    parser = argparse.ArgumentParser(prog="gensp-export", description=main.__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir")
     parser.add_argument("--format", default="all", choices=FORMATS + ("all",))
     parser.add_argument("--policy", default="deployed", choices=POLICIES,
                         help="deployed: the routed plan of RUN_DIR/deployment.json (gensp-compare)")
-    parser.add_argument("--out", default=None, help="output directory (default RUN_DIR/export)")
-    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET)
-    parser.add_argument("--platforms", default=",".join(DEFAULT_PLATFORMS), help="StableHLO lowering platforms")
-    parser.add_argument("--tolerance", type=float, default=TOLERANCE)
+    parser.add_argument("--out", default=None,
+                        help="output directory (default RUN_DIR/export); created (with its parents) when writing")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite existing policy_<kind>.* files (default: refuse, exit 2)")
+    parser.add_argument("--opset", type=int, default=DEFAULT_OPSET,
+                        help=f"ONNX opset, {lo}..{hi if hi is not None else '(onnx not installed)'} "
+                             f"(default {DEFAULT_OPSET})")
+    parser.add_argument("--platforms", default=",".join(DEFAULT_PLATFORMS),
+                        help=f"StableHLO lowering platforms, comma-separated from {', '.join(PLATFORMS)} "
+                             f"(default {','.join(DEFAULT_PLATFORMS)})")
+    parser.add_argument("--tolerance", type=float, default=TOLERANCE,
+                        help=f"parity bound on |exported - jax| / max(1, |jax|), a finite number > 0 "
+                             f"(default {TOLERANCE:g})")
     args = parser.parse_args(argv)
-    if args.opset < 13:
-        fail(f"--opset: must be >= 13, got {args.opset}")
-    platforms = tuple(p for p in args.platforms.split(",") if p)
-    bad = [p for p in platforms if p not in ("cpu", "cuda", "rocm", "tpu")]
-    if bad or not platforms:
-        fail(f"--platforms: unknown {','.join(bad) or args.platforms!r}; allowed: cpu, cuda, rocm, tpu")
     formats = FORMATS if args.format == "all" else (args.format,)
-    out = args.out or os.path.join(args.run_dir, "export")
+    if args.out is not None and not args.out.strip():
+        fail("--out: empty; give a directory (default RUN_DIR/export)")
+    out = args.out if args.out is not None else os.path.join(args.run_dir, "export")
     try:
+        platforms = check_flags(args.tolerance, args.opset, args.platforms, formats)
+        kind = _expected_kind(args.run_dir, args.policy)
+        check_out(out, artifact_names(kind, formats) if kind else [], args.force)
         policy = TaskPolicy.load(args.run_dir, args.policy)
-        meta = export_policy(policy, out, formats, args.opset, platforms, args.tolerance,
+        meta = export_policy(policy, out, formats, args.opset, platforms, args.tolerance, force=args.force,
                              source={"run_dir": os.path.abspath(args.run_dir), "policy": args.policy})
     except ConfigError as e:
         fail(str(e))
     except ParityError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(EXIT_PARITY)
+    except OSError as e:  # disk full, permissions changed meanwhile...: temp files are gone
+        fail(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e) or type(e).__name__)
     for fmt, art in meta["artifacts"].items():
         p = art["parity"]
         err = p.get("max_scaled_error", p.get("mismatches"))

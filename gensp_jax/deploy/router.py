@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from gensp_jax.deploy.compare import Estimate, TaskSet, describe, interval
-from gensp_jax.experiment.config import ConfigError
+from gensp_jax.errors import ConfigError
 
 CRITERIA = ("worst_case_floor", "data_scarcity", "dynamics_similarity", "mean_regret")
 PLANS = ("generalist", "specialists", "hybrid")
@@ -107,6 +107,7 @@ def validate_router_config(values: dict) -> RouterConfig:
 def load_router_config(overrides: list[str] = (), path: str | None = None) -> RouterConfig:
     """Defaults from `configs/deploy.yaml`, then the YAML at `path`, then dotted
     `overrides` (`deploy.KEY=VALUE` or `KEY=VALUE`, values parsed as YAML)."""
+    import yaml
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
@@ -121,6 +122,8 @@ def load_router_config(overrides: list[str] = (), path: str | None = None) -> Ro
         values = OmegaConf.to_container(cfg, resolve=True)
     except OmegaConfBaseException as e:
         raise ConfigError("deploy", str(e).splitlines()[0]) from None
+    except yaml.YAMLError as e:  # a malformed --deploy-config
+        raise ConfigError("--deploy-config", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
     return validate_router_config(values)
 
 

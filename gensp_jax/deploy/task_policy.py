@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from gensp_jax.experiment.config import ConfigError
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import descriptor_scaling
 
 KINDS = ("generalist", "specialists", "hybrid")
@@ -190,7 +190,8 @@ class TaskPolicy:
 
     @classmethod
     def load(cls, run_dir: str, policy: str = "deployed") -> "TaskPolicy":
-        """One call from a run directory: restore its latest checkpoint; `deployed` routes as its
+        """One call from a run directory (data only: nothing in it runs): restore its newest
+        checkpoint that restores; `deployed` routes as its
         `deployment.json` says (written by `gensp-compare`), `generalist`/`specialists` use one
         population everywhere."""
         from gensp_jax.experiment.run import restore_run
@@ -201,9 +202,10 @@ class TaskPolicy:
         exp, state, step, _ = restore_run(run_dir)
         if plan is None:
             return cls.from_experiment(exp, state, policy)
-        if plan["step"] != step:
+        if plan["step"] != step or len(plan["use_specialist"]) != exp.spec.train.n_tasks:
             raise ConfigError("policy", f"{os.path.join(run_dir, DEPLOYMENT_FILE)} routes update {plan['step']} "
-                              f"but the latest checkpoint is update {step}; rerun gensp-compare {run_dir}")
+                              f"({len(plan['use_specialist'])} tasks) but the newest checkpoint is update {step} "
+                              f"({exp.spec.train.n_tasks} tasks); rerun gensp-compare {run_dir}")
         return cls.from_experiment(exp, state, use_specialist=plan["use_specialist"])
 
     # ------------------------------------------------------------------ description
@@ -280,9 +282,18 @@ def check_descriptor_scaling(family, loc, scale) -> None:
 
 
 def read_deployment(run_dir: str) -> dict:
+    """The routing plan `gensp-compare` wrote (`step`, `use_specialist`), checked as data."""
     path = os.path.join(run_dir, DEPLOYMENT_FILE)
     if not os.path.exists(path):
         raise ConfigError("policy", f"{run_dir} has no {DEPLOYMENT_FILE}; run gensp-compare {run_dir} to "
                           "route it, or choose generalist or specialists")
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            plan = json.load(f)
+    except (ValueError, UnicodeDecodeError):
+        plan = None
+    ok = (isinstance(plan, dict) and isinstance(plan.get("step"), int) and isinstance(plan.get("use_specialist"), list)
+          and all(isinstance(u, bool) for u in plan["use_specialist"]))
+    if not ok:
+        raise ConfigError("policy", f"{path} is not a routing plan (step, use_specialist); rerun gensp-compare {run_dir}")
+    return plan

@@ -1,23 +1,75 @@
-"""Entry points: `gensp-train` (Hydra) and `gensp-eval`.
+"""Entry points: `gensp-train` (Hydra) and `gensp-eval`, and the error handling every console
+script shares (`guarded`).
 
-Bad input stops here, before anything is built or compiled: one line on stderr naming the
-field and what is allowed, exit status 2, nothing in the run directory touched.
+Exit statuses, the same for every console script:
+- 0: done;
+- 2: the invocation cannot go ahead as given: bad input (one line on stderr naming the field
+  and what is allowed, before anything is built or compiled, nothing in the run directory
+  touched), a path that cannot be written, a run directory another live process holds, a run
+  directory whose checkpoints are all damaged, or an OS or memory error on the way (one line);
+- 3: training diverged, or an evaluation came out non-finite (nothing non-finite is written);
+- 128 + N: stopped by signal N (SIGINT 130, SIGTERM 143); `gensp-train` checkpoints first.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 
 CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "configs"))
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+REQUIRED_GROUPS = ("family", "policy", "trainer")
 
 
-def fail(message: str) -> None:
+def fail(message: str, status: int = EXIT_BAD_INPUT) -> None:
     print(f"error: {message}", file=sys.stderr)
-    sys.exit(EXIT_BAD_INPUT)
+    sys.exit(status)
+
+
+def one_line(e: BaseException) -> str | None:
+    """The one line an error of the environment deserves, or None for an error of ours (a bug:
+    its traceback is worth more than a line)."""
+    from gensp_jax.errors import ConfigError
+
+    if isinstance(e, ConfigError):
+        return str(e)
+    if isinstance(e, OSError):
+        where = f"{e.filename}: " if e.filename else ""
+        return f"{where}{e.strerror or e}"
+    text = str(e)
+    if "RESOURCE_EXHAUSTED" in text or isinstance(e, MemoryError):
+        first = text.splitlines()[0] if text else type(e).__name__
+        return f"out of memory: {first[:300]}"
+    if type(e).__module__.startswith(("omegaconf", "hydra", "yaml")):  # config syntax
+        return text.splitlines()[0] if text else type(e).__name__
+    return None
+
+
+def guarded(main):
+    """A console script's `main` with the exit statuses above: errors of the input or the
+    environment as one line, never a traceback."""
+    import functools
+
+    @functools.wraps(main)
+    def run(*args, **kwargs):
+        from gensp_jax.errors import NonFiniteState
+
+        try:
+            return main(*args, **kwargs)
+        except NonFiniteState as e:
+            fail(str(e), EXIT_DIVERGED)
+        except KeyboardInterrupt:
+            fail("interrupted; nothing half-written was left behind", 128 + signal.SIGINT)
+        except Exception as e:  # noqa: BLE001 - sorted below: ours re-raised, the world's one line
+            line = one_line(e)
+            if line is None:
+                raise
+            fail(line)
+
+    return run
 
 
 def config_groups() -> dict[str, list[str]]:
@@ -35,33 +87,24 @@ def check_group_overrides(args: list[str]) -> None:
     groups = config_groups()
     for arg in args:
         key, eq, value = arg.lstrip("+~").partition("=")
+        if eq and key in REQUIRED_GROUPS and value == "null":
+            fail(f"{key}: a run needs one; allowed: {', '.join(groups[key])}")
         if eq and key in groups and value not in groups[key] and value != "null":
             fail(f"{key}: unknown {value!r}; allowed: {', '.join(groups[key])}")
 
 
+@guarded
 def _train_task(cfg) -> None:
     from omegaconf import OmegaConf
 
-    from gensp_jax.experiment.config import ConfigError, validate
+    from gensp_jax.experiment.config import validate
     from gensp_jax.experiment.report import format_table
     from gensp_jax.experiment.run import train
 
-    from gensp_jax.experiment.checkpoint import NonFiniteState
-
-    try:
-        config = OmegaConf.to_container(cfg, resolve=True)
-        config.pop("hydra", None)
-        exp_cfg = validate(config)
-        report = train(exp_cfg, config)
-    except ConfigError as e:
-        fail(str(e))
-    except NonFiniteState as e:  # training diverged: say who, keep the last good checkpoint
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(EXIT_DIVERGED)
-    except Exception as e:  # OmegaConf interpolation / type errors are bad input too
-        if type(e).__module__.startswith("omegaconf"):
-            fail(str(e).splitlines()[0])
-        raise
+    config = OmegaConf.to_container(cfg, resolve=True)
+    config.pop("hydra", None)
+    exp_cfg = validate(config)
+    report = train(exp_cfg, config)
     if report["status"] == "interrupted":
         sys.exit(128 + report["signal"])
     print(format_table(report))
@@ -87,6 +130,7 @@ def compose(overrides: list[str]):
         fail(text)
 
 
+@guarded
 def train_main() -> None:
     """`gensp-train experiment=NAME [key=value ...] run_dir=DIR`; with `-m`/`--multirun`,
     Hydra's launcher runs one job per point of the sweep (see `hydra/launcher` for SLURM)."""
@@ -116,23 +160,22 @@ def train_entry() -> None:
         os._exit(0)
 
 
+@guarded
 def eval_main(argv: list[str] | None = None) -> None:
-    """`gensp-eval RUN_DIR [--split train|heldout] [--episodes K]`."""
-    from gensp_jax.experiment.config import SPLITS, ConfigError
+    """`gensp-eval RUN_DIR [--split train|heldout] [--episodes K]`: the newest checkpoint that
+    restores, evaluated, written to RUN_DIR/report_<split>.json."""
+    from gensp_jax.experiment.config import SPLITS
 
     parser = argparse.ArgumentParser(prog="gensp-eval", description=eval_main.__doc__)
     parser.add_argument("run_dir")
     parser.add_argument("--split", default="train", choices=SPLITS)
     parser.add_argument("--episodes", type=int, default=None, help="episodes per task")
     args = parser.parse_args(argv)
-    if args.episodes is not None and args.episodes <= 0:
-        fail(f"--episodes: must be a positive integer, got {args.episodes}")
+    if args.episodes is not None and args.episodes < 2:
+        fail(f"--episodes: must be an integer >= 2 (a standard error needs two), got {args.episodes}")
     from gensp_jax.experiment.report import format_table
     from gensp_jax.experiment.run import evaluate_run
 
-    try:
-        report = evaluate_run(args.run_dir, args.split, args.episodes)
-    except ConfigError as e:
-        fail(str(e))
+    report = evaluate_run(args.run_dir, args.split, args.episodes)
     print(format_table(report))
     print(f"wrote {os.path.join(args.run_dir, f'report_{args.split}.json')}")

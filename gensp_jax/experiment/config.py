@@ -11,24 +11,18 @@ import dataclasses
 import inspect
 from typing import Any, Mapping
 
+from gensp_jax.errors import ConfigError, bounded, check_finite_tree, check_range, field_range
 from gensp_jax.policies.networks import ACTIVATIONS, CONTEXTS, HEADS, PolicyConfig
 from gensp_jax.sharding import MeshConfig, mesh_config
-from gensp_jax.tasks import FAMILIES
+from gensp_jax.tasks import FAMILIES, PARAMETER_RANGES, TASK_LISTS
 from gensp_jax.train.bc import BCConfig, BCRLConfig
 from gensp_jax.train.diffrollout import SAMPLINGS, SCHEDULES, DiffRolloutConfig
 from gensp_jax.train.ppo import ADV_NORMS, LOG_STDS, PPOConfig
 
 TRAINERS = {"diffrollout": DiffRolloutConfig, "ppo": PPOConfig, "bc": BCConfig, "bc_rl": BCRLConfig}
 BUDGET_MODES = ("matched_per_task", "matched_total")
+TOP_LEVEL_KEYS = ("name", "seed", "run_dir", "family", "policy", "trainer", "budget", "run", "eval", "mesh", "hydra")
 SPLITS = ("train", "heldout")
-
-
-class ConfigError(ValueError):
-    """Bad input, reported as `field: what is wrong; what is allowed`."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +71,7 @@ class RunConfig:
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    episodes: int = 4096
+    episodes: int = bounded(4096, ge=2)  # per task; a standard error needs two
     seed: int = 1234
 
 
@@ -133,7 +127,7 @@ def _check_type(field: str, value, default):
     if not ok:
         raise ConfigError(field, f"must be {kind}, got {value!r}")
     if isinstance(default, float):
-        return float(value)
+        return float(check_range(field, value))
     return tuple(value) if isinstance(value, list) else value
 
 
@@ -149,6 +143,9 @@ def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
         untyped = fields[key].type in ("object", "Any")  # e.g. an int or a per-task list
         kwargs[key] = (tuple(v) if isinstance(v, list) else v) if untyped else _check_type(
             f"{group}.{key}", v, fields[key].default)
+        allowed = field_range(fields[key])
+        if allowed is not None and kwargs[key] is not None:
+            check_range(f"{group}.{key}", kwargs[key], allowed)
     return cls(**kwargs)
 
 
@@ -160,13 +157,32 @@ def _family(values: Mapping) -> tuple[str, dict]:
         if key not in params:
             raise ConfigError(f"family.{key}", f"unknown key for {name}; allowed: {', '.join(params)}")
         values[key] = _check_type(f"family.{key}", v, params[key].default)
+        check_finite_tree(f"family.{key}", values[key])
+        if key in PARAMETER_RANGES and values[key] is not None:
+            check_range(f"family.{key}", values[key], PARAMETER_RANGES[key])
+        if key in TASK_LISTS and values[key] is not None and (not isinstance(values[key], (list, tuple))
+                                                              or len(values[key]) == 0):
+            raise ConfigError(f"family.{key}", f"must be a list of at least one task (null: the default), "
+                              f"got {values[key]!r}")
     for key in ("n_tasks", "horizon"):
         if key in values:
             _positive_int(f"family.{key}", values[key])
     gamma = values.get("gamma")
     if gamma is not None and not (0.0 < float(gamma) <= 1.0):
         raise ConfigError("family.gamma", f"must be in (0, 1], got {gamma!r}")
+    _family_consistency(name, params, values)
     return name, values
+
+
+def _family_consistency(name: str, params, values: Mapping) -> None:
+    """Checks across a family's keywords: ordered ranges, and linear families whose optimum is
+    not identically zero (a relative regret divides by it)."""
+    get = lambda key: values.get(key, params[key].default if key in params else None)
+    if "a_min" in params and get("a_values") is None and not get("a_min") <= get("a_max"):
+        raise ConfigError("family.a_min", f"must be <= family.a_max={get('a_max')!r}, got {get('a_min')!r}")
+    if "x0_std" in params and "noise_std" in params and get("x0_std") == 0 and get("noise_std") == 0:
+        raise ConfigError("family.x0_std", f"{name} with x0_std = noise_std = 0 never leaves x = 0 (every "
+                          "return is 0): give one of them a value > 0")
 
 
 def _policy(values: Mapping) -> PolicyConfig:
@@ -177,34 +193,25 @@ def _policy(values: Mapping) -> PolicyConfig:
     for key in ("encoder", "head_hidden", "context_hidden"):
         for width in getattr(policy, key):
             _positive_int(f"policy.{key}", width)
-    _positive_int("policy.context_dim", policy.context_dim)
-    if policy.head_penalty < 0:
-        raise ConfigError("policy.head_penalty", f"must be >= 0, got {policy.head_penalty!r}")
     return policy
 
 
 def _trainer(values: Mapping):
     name = _choice("trainer.name", values.get("name"), tuple(TRAINERS))
-    trainer = _dataclass_from(TRAINERS[name], "trainer", values)
+    trainer = _dataclass_from(TRAINERS[name], "trainer", values)  # with each field's declared range
     has = lambda key: hasattr(trainer, key)
-    for key in ("updates", "epochs", "minibatches"):
-        if has(key):
-            _positive_int(f"trainer.{key}", getattr(trainer, key))
     choices = {"lr_schedule": SCHEDULES, "task_sampling": SAMPLINGS, "log_std": LOG_STDS,
                "advantage_norm": ADV_NORMS}
     for key, allowed in choices.items():
         if has(key):
             _choice(f"trainer.{key}", getattr(trainer, key), allowed)
-    for key in ("lr", "max_grad_norm"):
-        if not getattr(trainer, key) > 0:
-            raise ConfigError(f"trainer.{key}", f"must be > 0, got {getattr(trainer, key)!r}")
-    if has("window") and (not _is_int(trainer.window) or trainer.window < 0):
-        raise ConfigError("trainer.window", f"must be an integer >= 0 (0: full backpropagation), got {trainer.window!r}")
-    if has("unroll_length") and (not _is_int(trainer.unroll_length) or trainer.unroll_length < 0):
-        raise ConfigError("trainer.unroll_length",
-                          f"must be an integer >= 0 (0: whole episodes), got {trainer.unroll_length!r}")
-    if has("batch_size") and (not _is_int(trainer.batch_size) or trainer.batch_size < 0):
-        raise ConfigError("trainer.batch_size", f"must be an integer >= 0, got {trainer.batch_size!r}")
+    if has("bc_pretrain_updates") and trainer.bc_pretrain_updates > trainer.updates:
+        raise ConfigError("trainer.bc_pretrain_updates",
+                          f"must be <= trainer.updates={trainer.updates}, got {trainer.bc_pretrain_updates!r}")
+    if has("demos_per_task"):
+        counts = trainer.demos_per_task
+        if not all(_is_int(c) and c >= 1 for c in (counts if isinstance(counts, tuple) else (counts,))):
+            raise ConfigError("trainer.demos_per_task", f"must be a positive integer or a list of them, got {counts!r}")
     return name, trainer
 
 
@@ -241,6 +248,9 @@ def family_n_tasks(name: str, kwargs: Mapping) -> int:
 
 def validate(cfg: Mapping) -> ExperimentConfig:
     """The composed config (a plain dict, interpolations resolved) -> `ExperimentConfig`."""
+    for key in cfg:
+        if key not in TOP_LEVEL_KEYS:
+            raise ConfigError(str(key), f"unknown key; allowed: {', '.join(TOP_LEVEL_KEYS)}")
     for group in ("family", "policy", "trainer", "budget"):
         if not isinstance(cfg.get(group), Mapping):
             raise ConfigError(group, "missing config group")
@@ -258,7 +268,6 @@ def validate(cfg: Mapping) -> ExperimentConfig:
         raise ConfigError("run.chunk_updates", f"{run.chunk_updates} must divide trainer.updates="
                           f"{trainer.updates} (every chunk runs the same compiled program)")
     evaluation = _dataclass_from(EvalConfig, "eval", cfg.get("eval", {}), skip=())
-    _positive_int("eval.episodes", evaluation.episodes)
     seed = cfg.get("seed", 0)
     if not _is_int(seed):
         raise ConfigError("seed", f"must be an integer, got {seed!r}")

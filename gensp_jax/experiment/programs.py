@@ -13,7 +13,9 @@ does the same, so both paths run the same executable and give bitwise the same r
 
 Single device only (the caller falls back to `jax.jit` on a mesh of several devices). Any
 failure to export, store or read an entry falls back to tracing: the cache can make a run
-faster, never wrong or broken. With `max_bytes`, each store then removes the least recently
+faster, never wrong or broken. An entry is data, never code: the export is StableHLO and its
+output structure is JSON (`tree_to_json`) whose node types are looked up among classes already
+imported from a fixed set of packages, so a planted entry can at worst miss. With `max_bytes`, each store then removes the least recently
 used entries (a hit counts as a use) until the directory's entries fit; every edit of the
 package's source keys new entries, so without a cap the directory only grows.
 """
@@ -21,12 +23,13 @@ package's source keys new entries, so without a cap the directory only grows.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import hashlib
 import importlib.metadata
 import json
 import os
-import pickle
+import sys
 import tempfile
 from typing import Any, Callable, Sequence
 
@@ -103,9 +106,88 @@ def compile_plain(fn: Callable, args: Sequence, donate_argnums: tuple[int, ...] 
     return Program(compiled, jax.tree.map(_shape_of, compiled.out_info), status)
 
 
+# The packages whose pytree node types an entry's output structure may name.
+TRUSTED_PACKAGES = ("builtins", "collections", "gensp_jax", "jax", "jaxlib", "flax", "optax", "brax", "mujoco", "numpy")
+
+
+def _type_name(t: type) -> str:
+    return f"{t.__module__}:{t.__qualname__}"
+
+
+def _trusted_type(name: str) -> type:
+    """The class `module:qualname` names, if its module is already imported and belongs to a
+    trusted package; found by walking module and class dictionaries (no import, no
+    `__getattr__` hook runs)."""
+    if name == "builtins:NoneType":  # the one node type `builtins` does not name
+        return type(None)
+    module, _, qualname = name.partition(":")
+    if module.split(".")[0] not in TRUSTED_PACKAGES or module not in sys.modules:
+        raise ValueError(f"untrusted type {name!r}")
+    obj = sys.modules[module]
+    for part in qualname.split("."):
+        obj = vars(obj).get(part)
+        if obj is None:
+            raise ValueError(f"no type {name!r}")
+    if not isinstance(obj, type):
+        raise ValueError(f"{name!r} is not a type")
+    return obj
+
+
+def _aux_to_json(aux):
+    if aux is None or isinstance(aux, (bool, int, float, str)):
+        return aux
+    if isinstance(aux, enum.Enum):
+        return {"enum": _type_name(type(aux)), "name": aux.name}
+    if isinstance(aux, (list, tuple)):
+        return {"list" if isinstance(aux, list) else "tuple": [_aux_to_json(a) for a in aux]}
+    raise TypeError(f"pytree node data of type {type(aux).__name__} has no JSON form")
+
+
+def _aux_from_json(obj):
+    if not isinstance(obj, dict):
+        return obj
+    if "enum" in obj:
+        enum_type = _trusted_type(obj["enum"])
+        if not issubclass(enum_type, enum.Enum):
+            raise ValueError(f"{obj['enum']!r} is not an enum")
+        return enum_type[obj["name"]]
+    if "list" in obj:
+        return [_aux_from_json(a) for a in obj["list"]]
+    return tuple(_aux_from_json(a) for a in obj["tuple"])
+
+
+def tree_to_json(tree: jax.tree_util.PyTreeDef):
+    """A tree structure as plain JSON data: `null` for a leaf, else `[type, node data, children]`."""
+    node = tree.node_data()
+    if node is None:
+        return None
+    kind, aux = node
+    return [_type_name(kind), _aux_to_json(aux), [tree_to_json(c) for c in tree.children()]]
+
+
+def tree_from_json(obj) -> jax.tree_util.PyTreeDef:
+    """The inverse of `tree_to_json`; raises on a type outside `TRUSTED_PACKAGES`."""
+    from jax._src.tree_util import default_registry  # the registry jax.tree.flatten uses
+
+    if obj is None:
+        return jax.tree.structure(0)
+    name, aux, children = obj
+    node = (_trusted_type(name), _aux_from_json(aux))
+    return jax.tree_util.PyTreeDef.from_node_data_and_children(default_registry, node,
+                                                                [tree_from_json(c) for c in children])
+
+
+def _shapes_to_json(shapes) -> list:
+    return [[list(s.shape), str(s.dtype), bool(s.weak_type)] for s in shapes]
+
+
+def _shapes_from_json(obj) -> list:
+    return [jax.ShapeDtypeStruct(tuple(shape), jax.numpy.dtype(dtype), weak_type=weak) for shape, dtype, weak in obj]
+
+
 class ProgramCache:
-    """`directory/<key>.bin` (the serialized export) beside `<key>.tree` (the pickled output
-    structure). `context`: plain data naming the program's configuration (it must determine
+    """`directory/<key>.bin` (the serialized export) beside `<key>.json` (the output's tree
+    structure and leaf shapes, `tree_to_json`). `context`: plain data naming the program's configuration (it must determine
     every Python value the traced function closes over). `max_bytes`: the most the entries may
     hold together after a store (None: no limit); the entry just stored always stays."""
 
@@ -155,16 +237,18 @@ class ProgramCache:
         try:
             with open(path + ".bin", "rb") as f:
                 blob = f.read()
-            with open(path + ".tree", "rb") as f:
-                out_tree = pickle.load(f)
-        except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+            with open(path + ".json") as f:
+                out = json.load(f)
+        except OSError:
             return None
-        return jax.export.deserialize(bytearray(blob)), out_tree
+        return jax.export.deserialize(bytearray(blob)), (tree_from_json(out["tree"]), _shapes_from_json(out["leaves"]))
 
     def _write(self, path: str, exported, out_tree) -> None:
         os.makedirs(self.directory, exist_ok=True)
-        # .tree first, .bin last, each by an atomic rename: a reader sees both or no .bin.
-        for suffix, data in ((".tree", pickle.dumps(out_tree)), (".bin", exported.serialize())):
+        tree, shapes = out_tree
+        structure = json.dumps({"tree": tree_to_json(tree), "leaves": _shapes_to_json(shapes)}).encode()
+        # .json first, .bin last, each by an atomic rename: a reader sees both or no .bin.
+        for suffix, data in ((".json", structure), (".bin", exported.serialize())):
             fd, tmp = tempfile.mkstemp(dir=self.directory, suffix=".tmp")
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
@@ -181,7 +265,7 @@ class ProgramCache:
                 base = os.path.join(self.directory, name[:-len(".bin")])
                 try:
                     used, size = os.path.getmtime(base + ".bin"), os.path.getsize(base + ".bin")
-                    size += os.path.getsize(base + ".tree") if os.path.exists(base + ".tree") else 0
+                    size += os.path.getsize(base + ".json") if os.path.exists(base + ".json") else 0
                 except OSError:  # removed meanwhile
                     continue
                 entries.append((used, size, base))
@@ -191,7 +275,7 @@ class ProgramCache:
                 break
             if base == keep:
                 continue
-            for suffix in (".bin", ".tree"):  # .bin first: a reader never sees a .bin without its .tree
+            for suffix in (".bin", ".json"):  # .bin first: a reader never sees a .bin without its .json
                 try:
                     os.remove(base + suffix)
                 except OSError:

@@ -20,9 +20,12 @@ import numpy as np
 
 from gensp_jax import evaluate as ev
 from gensp_jax import sharding
-from gensp_jax.experiment.config import ConfigError, ExperimentConfig, config_diff, lane_steps, training_identity
+from gensp_jax.errors import ConfigError, NonFiniteState
+from gensp_jax.experiment import memory
+from gensp_jax.experiment.config import ExperimentConfig, config_diff, family_n_tasks, lane_steps, training_identity
+from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, write_text
 from gensp_jax.oracles import is_linear, linear_baselines, oracle_returns
-from gensp_jax.population import PopulationState, make_chunk, make_population
+from gensp_jax.population import PopulationState, make_chunk, make_population, member_finite
 from gensp_jax.tasks import FAMILIES, FamilySpec, TaskFamily
 from gensp_jax.train.diffrollout import make_diffrollout
 from gensp_jax.train.base import Trainer, policy_state
@@ -143,16 +146,37 @@ def build_layout(cfg: ExperimentConfig, spec: FamilySpec) -> sharding.Layout:
     return layout
 
 
-def build(cfg: ExperimentConfig) -> Experiment:
+def check_memory(cfg: ExperimentConfig, spec: FamilySpec | None = None, training: bool = True) -> None:
+    """Refuse sizes that cannot fit the device: before the family is built (`spec` None: a bound
+    from the config's numbers alone), then with the family's env (`memory`). `training=False`
+    (a finished run restored for evaluation): the family's size alone; evaluations check their
+    own episode counts."""
+    b = cfg.budget
+    lanes = b.generalist_episodes + b.n_tasks * b.specialist_episodes
+    if spec is None:
+        memory.check_config_sizes(family_n_tasks(cfg.family, cfg.family_kwargs), lanes if training else 0,
+                                  cfg.eval.episodes if training else 0)
+    elif training:
+        if cfg.trainer_name != "bc":  # BC plays no episodes while it trains
+            memory.check_training(cfg, spec, lane_steps(cfg.trainer, spec.env.horizon),
+                                  keeps_dynamics=cfg.trainer_name == "diffrollout")
+        memory.check_evaluation("eval.episodes", spec, spec.train, cfg.eval.episodes, is_linear(spec), cfg.policy)
+
+
+def build(cfg: ExperimentConfig, for_training: bool = True) -> Experiment:
+    """Everything `cfg` describes. `for_training=False` (a finished run restored for
+    evaluation): no training-size check, and BC's demonstrations are not recorded or loaded."""
+    check_memory(cfg, training=for_training)
     try:
         spec = FAMILIES[cfg.family](**cfg.family_kwargs)
     except ValueError as e:  # e.g. reward tables of the wrong shape
         field, _, message = str(e).partition(": ")
         raise ConfigError(field if message else "family", message or str(e)) from None
+    check_memory(cfg, spec, training=for_training)
     layout = build_layout(cfg, spec)
     gen, specialists = build_trainers(cfg, spec, layout)
     family, meta = spec.train, None
-    if cfg.trainer_name in ("bc", "bc_rl"):
+    if cfg.trainer_name in ("bc", "bc_rl") and for_training:
         family, meta = attach_demos(cfg, spec)
     population = make_population(gen, specialists, spmd_axis_name=sharding.TASK_AXIS)
     return Experiment(cfg, spec, family, gen, specialists, population, meta, layout)
@@ -362,18 +386,29 @@ def chunk_metrics(step: int, metrics) -> dict:
 
 
 def read_metrics(run_dir: str, up_to_step: int | None = None) -> list[dict]:
+    """The rows of `metrics.jsonl` (up to `up_to_step`). A last line cut short (a kill while it
+    was written) is dropped: the chunk it belonged to is not in any checkpoint either."""
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(path):
         return []
     with open(path) as f:
-        rows = [json.loads(line) for line in f if line.strip()]
+        lines = [line for line in f if line.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if i + 1 == len(lines):
+                break
+            raise ConfigError("run_dir", f"{path} line {i + 1} is not JSON; the metrics file is damaged") from None
+        if not isinstance(row, dict) or not isinstance(row.get("step"), int):
+            raise ConfigError("run_dir", f"{path} line {i + 1} is not a metrics row")
+        rows.append(row)
     return [r for r in rows if up_to_step is None or r["step"] <= up_to_step]
 
 
 def write_metrics(run_dir: str, rows: list[dict]) -> None:
-    with open(os.path.join(run_dir, "metrics.jsonl"), "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
+    write_text(os.path.join(run_dir, "metrics.jsonl"), "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def append_metrics(run_dir: str, row: dict) -> None:
@@ -389,13 +424,27 @@ def enable_compilation_cache(path: str | None) -> None:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
+def read_config(run_dir: str) -> dict | None:
+    """The run's stored `config.json` (None where there is none); a file that is not a JSON
+    object is a one-line error."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            config = json.load(f)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ConfigError("run_dir", f"{path} is not valid JSON ({e}); the run directory is damaged") from None
+    if not isinstance(config, dict):
+        raise ConfigError("run_dir", f"{path} holds no config object")
+    return config
+
+
 def check_resumable(run_dir: str, config: dict) -> bool:
     """True if run_dir holds a run to resume; raises if it holds a different run."""
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
+    saved = read_config(run_dir)
+    if saved is None:
         return False
-    with open(path) as f:
-        saved = json.load(f)
     diff = config_diff(training_identity(saved), training_identity(config))
     if diff:
         raise ConfigError("run_dir", f"{run_dir} holds a run with a different config (differs in: "
@@ -407,26 +456,58 @@ def train(cfg: ExperimentConfig, config: dict, log=print) -> dict:
     """Train (or resume) the run in `cfg.run_dir`; returns the report (also written to disk).
 
     `config` is the resolved config as plain data: saved beside and inside the checkpoints.
-    The report carries `"status": "interrupted"` if a signal stopped the run early.
+    The report carries `"status": "interrupted"` if a signal stopped the run early (during
+    training or during the final evaluation; the last update is checkpointed either way).
+    One process writes a run directory at a time (`rundir.RunLock`); a run directory this call
+    made is removed again if the run fails before it finishes (not when it diverges: its
+    metrics say how).
     """
     t_start = time.perf_counter()
+    check_writable(cfg.run_dir, "run_dir")  # before anything is built or compiled
     enable_compilation_cache(cfg.run.compilation_cache)
     sharding.initialize_distributed(cfg.mesh)  # several hosts: before anything touches the devices
     from gensp_jax.experiment.plots import PlotWorker
 
-    with contextlib.closing(PlotWorker().start() if cfg.run.plots else PlotWorker()) as plotter:
-        return _train(cfg, config, log, t_start, plotter)
+    exp = build(cfg)  # config errors the schema cannot see surface here, before any file is written
+    if not sharding.is_primary():  # only the primary process writes (and holds the lock)
+        os.makedirs(cfg.run_dir, exist_ok=True)
+        return _train(exp, config, log, t_start, PlotWorker())
+    # A diverged run keeps its directory: its config and metrics say how it diverged.
+    with created_dirs(cfg.run_dir, keep_on=(NonFiniteState,)), RunLock(cfg.run_dir):
+        with contextlib.closing(PlotWorker().start() if cfg.run.plots else PlotWorker()) as plotter:
+            return _train(exp, config, log, t_start, plotter)
 
 
-def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) -> dict:
+def _initial_state(exp: Experiment, ckpt, config: dict, resuming: bool, programs, family, log):
+    """(state, abstract state, update) to start from: the newest checkpoint that restores when
+    resuming, else a fresh init."""
+    cfg, layout = exp.cfg, exp.layout
+    if resuming and ckpt.latest_step() is not None:
+        abstract = exp.abstract_state()
+        # Restored straight into this run's shardings, whatever the device count that wrote it.
+        # A damaged newer checkpoint is reported, moved aside and skipped (the resumed run saves
+        # those updates again).
+        state, step = ckpt.restore(layout.abstract(abstract), config, quarantine=True)
+        if step % cfg.run.chunk_updates:
+            raise ConfigError("run.chunk_updates", f"{cfg.run.chunk_updates} does not divide the checkpointed "
+                              f"update {step}; resume with the chunk size the run was started with")
+        log(f"resuming {cfg.run_dir} from update {step}")
+        return state, abstract, step
+    key = layout.put(jax.random.PRNGKey(cfg.seed))
+    if programs is None:
+        abstract = exp.abstract_state()
+        return layout.jit_init(exp.trainer.init, abstract)(key, family), abstract, 0
+    init = programs.compile("init", exp.trainer.init, (key, family))  # a rerun of this config skips tracing
+    return init(key, family), init.out_shapes, 0
+
+
+def _train(exp: Experiment, config: dict, log, t_start: float, plotter) -> dict:
     from gensp_jax.experiment.checkpoint import Checkpointer
 
-    run_dir = cfg.run_dir
-    exp = build(cfg)  # config errors the schema cannot see surface here, before any file is written
+    cfg, run_dir = exp.cfg, exp.cfg.run_dir
     resuming = check_resumable(run_dir, config)
     layout, primary = exp.layout, sharding.is_primary()
     family = layout.put(exp.train_family)  # replicated on every device of the mesh
-    os.makedirs(run_dir, exist_ok=True)
     if exp.demos_meta is not None and primary:
         from gensp_jax.train.bc import save_demos
 
@@ -435,28 +516,12 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
     ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
     programs = program_cache(exp)
-    if resuming and ckpt.latest_step() is not None:
-        abstract = exp.abstract_state()
-        # Restored straight into this run's shardings, whatever the device count that wrote it.
-        state, step = ckpt.restore(layout.abstract(abstract), config)
-        if step % cfg.run.chunk_updates:
-            raise ConfigError("run.chunk_updates", f"{cfg.run.chunk_updates} does not divide the checkpointed "
-                              f"update {step}; resume with the chunk size the run was started with")
-        log(f"resuming {run_dir} from update {step}")
-    else:
-        key, step = layout.put(jax.random.PRNGKey(cfg.seed)), 0
-        if programs is None:
-            abstract = exp.abstract_state()
-            state = layout.jit_init(exp.trainer.init, abstract)(key, family)
-        else:  # a rerun of this config skips tracing
-            init = programs.compile("init", exp.trainer.init, (key, family))
-            abstract, state = init.out_shapes, init(key, family)
+    state, abstract, step = _initial_state(exp, ckpt, config, resuming, programs, family, log)
     if primary:
-        with open(os.path.join(run_dir, "config.json"), "w") as f:
-            json.dump(config, f, indent=1)
+        write_text(os.path.join(run_dir, "config.json"), json.dumps(config, indent=1))
         write_metrics(run_dir, read_metrics(run_dir, up_to_step=step))
     # The run's one training compile.
-    chunk_fn = make_chunk(exp.trainer, cfg.run.chunk_updates)
+    chunk_fn = make_chunk(exp.trainer, cfg.run.chunk_updates, finite=member_finite)
     if programs is None:
         chunk = layout.jit_chunk(chunk_fn, abstract).lower(state, family).compile()
     else:
@@ -464,18 +529,18 @@ def _train(cfg: ExperimentConfig, config: dict, log, t_start: float, plotter) ->
     compile_s = time.perf_counter() - t0
     # Shapes only (one device, like the evaluation), taken before the loop donates the buffers.
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state)
-    with ThreadPoolExecutor(1) as pool:  # the evaluation compiles while training runs
-        program = pool.submit(evaluation_program, exp, shapes, "train")
-        report = _loop(exp, state, step, chunk, ckpt, config, log, family, plotter, program)
+    with ThreadPoolExecutor(1) as pool, StopRequested().installed() as stop:
+        program = pool.submit(evaluation_program, exp, shapes, "train")  # compiles while training runs
+        report = _loop(exp, state, step, chunk, ckpt, config, log, family, plotter, program, stop)
     report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start,
                             program_cache="off" if programs is None else chunk.status)
     if report["status"] == "finished" and primary:
-        _write_report(run_dir, "report.json", report)
+        write_report(run_dir, "report.json", report)
     return report
 
 
 def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, family: TaskFamily,
-          plotter, program) -> dict:
+          plotter, program, stop: StopRequested) -> dict:
     cfg, primary = exp.cfg, sharding.is_primary()
     n_chunks = cfg.trainer.updates // cfg.run.chunk_updates
     done_chunks = step // cfg.run.chunk_updates
@@ -485,10 +550,11 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, fam
     t0 = time.perf_counter()
     bar = tqdm(total=n_chunks, initial=done_chunks, disable=not (cfg.run.progress and primary), unit="chunk",
                desc=cfg.name, leave=False)
-    with StopRequested().installed() as stop, count_compiles() as n_compiles:
+    with count_compiles() as n_compiles:
         for c in range(done_chunks, n_chunks):
             state, metrics = chunk(state, family)
             step = (c + 1) * cfg.run.chunk_updates
+            check_finite_chunk(metrics, step, ckpt)
             row = chunk_metrics(step, metrics)
             if primary:
                 append_metrics(cfg.run_dir, row)
@@ -518,6 +584,10 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, fam
     if status == "interrupted":
         return {"status": status, "signal": stop.signum, "step": step, "timing": timing}
     report = evaluate_populations(exp, state, "train", program=program.result())
+    if stop.signum is not None:  # during the final evaluation: the last update is checkpointed
+        log(f"\nsignal {stop.signum} during the final evaluation: update {step} is checkpointed in "
+            f"{cfg.run_dir}; run the same command to evaluate it")
+        return {"status": "interrupted", "signal": stop.signum, "step": step, "timing": timing}
     report.update(status=status, step=step, budget=budget, trainer=cfg.trainer_name, timing=timing)
     if cfg.run.plots and primary:
         try:
@@ -525,6 +595,18 @@ def _loop(exp: Experiment, state, step: int, chunk, ckpt, config: dict, log, fam
         except RuntimeError as e:  # a broken plot must not cost the report
             log(f"warning: {e}")
     return report
+
+
+def check_finite_chunk(metrics, step: int, ckpt) -> None:
+    """Stop at the first chunk whose train state holds NaN or inf (`make_chunk`'s flags), naming
+    the population members, before anything of it is logged or checkpointed."""
+    flags = jax.device_get(metrics["finite"])
+    bad = ([] if flags["generalist"] else ["generalist"]) + [
+        f"specialist {i}" for i in np.flatnonzero(~np.asarray(flags["specialists"], bool))]
+    if bad:
+        last = ckpt.latest_step()
+        kept = "no checkpoint was written" if last is None else f"the last checkpoint is update {last}"
+        raise NonFiniteState(f"non-finite values at update {step} in: {', '.join(bad)}; not checkpointed ({kept})")
 
 
 def stated_budget(exp: Experiment) -> dict:
@@ -540,37 +622,88 @@ def stated_budget(exp: Experiment) -> dict:
     return budget
 
 
-def _write_report(run_dir: str, name: str, report: dict) -> None:
-    with open(os.path.join(run_dir, name), "w") as f:
-        json.dump(report, f, indent=1)
+def nonfinite_entries(tree, prefix: str = "") -> list[str]:
+    """Dotted keys of the floats in a report that are NaN or inf."""
+    if isinstance(tree, float):
+        return [] if np.isfinite(tree) else [prefix or "."]
+    if isinstance(tree, dict):
+        return [k for key, v in tree.items() for k in nonfinite_entries(v, f"{prefix}.{key}" if prefix else str(key))]
+    if isinstance(tree, (list, tuple)):
+        return [k for i, v in enumerate(tree) for k in nonfinite_entries(v, f"{prefix}[{i}]")]
+    return []
 
 
-def restore_run(run_dir: str, mesh: dict | None = None):
-    """(Experiment, state, step, config) of the latest checkpoint in a finished or stopped run.
+def write_report(run_dir: str, name: str, report: dict) -> None:
+    """`report` as `run_dir/name`, atomically, after checking every number in it is finite
+    (a report of NaN is never written: `NonFiniteState`)."""
+    bad = nonfinite_entries({k: v for k, v in report.items() if k != "timing"})
+    if bad:
+        raise NonFiniteState(f"the evaluation is not finite ({len(bad)} entries, e.g. {', '.join(bad[:3])}); "
+                             f"{name} not written")
+    write_text(os.path.join(run_dir, name), json.dumps(report, indent=1))
+
+
+# The one `run` setting a stored config keeps when a run is restored: it is part of the run's
+# identity (checkpoint steps are multiples of it). Everything else under `run` (caches, paths,
+# progress, plots) belongs to the host of the invocation, never to the run directory.
+STORED_RUN_KEYS = ("chunk_updates",)
+
+
+def load_experiment(run_dir: str, mesh: dict | None = None, run: dict | None = None) -> tuple[Experiment, dict]:
+    """(Experiment, config) of a run directory's stored config, built and not yet restored. The
+    run directory is data: its config is validated like any input, and none of its host-side
+    `run` settings are taken (`STORED_RUN_KEYS`); BC's demonstrations are not re-recorded.
 
     mesh: the `mesh` group to restore onto (default: one device, whatever the run trained on;
-    orbax reshards the checkpoint into it)."""
-    from gensp_jax.experiment.checkpoint import Checkpointer
+    orbax reshards the checkpoint into it). run: this host's `run` settings (default: the
+    schema's defaults: no program or compilation cache)."""
     from gensp_jax.experiment.config import validate
 
-    path = os.path.join(run_dir, "config.json")
-    if not os.path.exists(path):
+    if not os.path.isdir(run_dir):
+        raise ConfigError("run_dir", f"{run_dir} is not a directory")
+    config = read_config(run_dir)
+    if config is None:
         raise ConfigError("run_dir", f"{run_dir} holds no run (no config.json)")
-    with open(path) as f:
-        config = json.load(f)
+    stored = config.get("run") if isinstance(config.get("run"), dict) else {}
+    config["run"] = {**{k: stored[k] for k in STORED_RUN_KEYS if k in stored}, **(run or {})}
     config["run_dir"] = run_dir
     config["mesh"] = dict(mesh or {"devices": 1})
-    exp = build(validate(config))
-    ckpt = Checkpointer(run_dir, create=False)
-    state, step = ckpt.restore(exp.layout.abstract(exp.abstract_state()), config)
-    ckpt.close()
+    return build(validate(config), for_training=False), config
+
+
+def restore_state(exp: Experiment, config: dict):
+    """(state, step) of the newest checkpoint in `exp`'s run directory that restores."""
+    from gensp_jax.experiment.checkpoint import Checkpointer
+
+    ckpt = Checkpointer(exp.cfg.run_dir, create=False)
+    try:
+        return ckpt.restore(exp.layout.abstract(exp.abstract_state()), config)
+    finally:
+        ckpt.close()
+
+
+def restore_run(run_dir: str, mesh: dict | None = None, run: dict | None = None):
+    """(Experiment, state, step, config) of the newest checkpoint that restores in a finished or
+    stopped run (`load_experiment`, then `restore_state`)."""
+    exp, config = load_experiment(run_dir, mesh, run)
+    state, step = restore_state(exp, config)
     return exp, state, step, config
 
 
 def evaluate_run(run_dir: str, split: str = "train", episodes: int | None = None) -> dict:
-    """`gensp-eval`: restore the latest checkpoint and write `report_<split>.json`."""
-    exp, state, step, _ = restore_run(run_dir)
-    report = evaluate_populations(exp, state, split, episodes)
-    report.update(status="evaluated", step=step, trainer=exp.cfg.trainer_name)
-    _write_report(run_dir, f"report_{split}.json", report)
+    """`gensp-eval`: restore the newest checkpoint that restores and write `report_<split>.json`.
+    Everything that can refuse (the run's config, the write permission, the evaluation's size)
+    is checked before the run's lock is taken and anything is restored or compiled."""
+    why = can_write(run_dir) if os.path.isdir(run_dir) else None
+    if why is not None:
+        raise ConfigError("run_dir", f"cannot write report_{split}.json in {run_dir}: {why}")
+    exp, config = load_experiment(run_dir)
+    episodes = exp.cfg.eval.episodes if episodes is None else episodes
+    memory.check_evaluation("--episodes", exp.spec, split_family(exp, split), episodes, is_linear(exp.spec),
+                            exp.cfg.policy)
+    with RunLock(run_dir):
+        state, step = restore_state(exp, config)
+        report = evaluate_populations(exp, state, split, episodes)
+        report.update(status="evaluated", step=step, trainer=exp.cfg.trainer_name)
+        write_report(run_dir, f"report_{split}.json", report)
     return report

@@ -492,7 +492,7 @@ def run_group(group: Group, sweep_dir: str, stop, log) -> str:
     t0 = time.perf_counter()
     if ckpt.latest_step() is not None:
         abstract = jax.eval_shape(jax.vmap(init), keys, families)
-        states, step = ckpt.restore(abstract, group_config)
+        states, step = ckpt.restore(abstract, group_config, quarantine=True)
         log(f"resuming group {group.gid} from update {step}")
     else:
         states, step = jax.jit(jax.vmap(init))(keys, families), 0
@@ -624,5 +624,5 @@ def write_point(point: SweepPoint, exp, state, step: int, reports: dict, timing:
         from gensp_jax.experiment import plots
 
         plots.write_all(run_dir, train, run_mod.read_metrics(run_dir))
-    run_mod._write_report(run_dir, "report_heldout.json", held)
-    run_mod._write_report(run_dir, "report.json", train)  # last: its presence marks the point finished
+    run_mod.write_report(run_dir, "report_heldout.json", held)
+    run_mod.write_report(run_dir, "report.json", train)  # last: its presence marks the point finished

@@ -14,6 +14,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from gensp_jax.errors import bounded
+
 CONTEXTS = ("none", "task_id", "one_hot", "descriptor")
 HEADS = ("concat", "multihead", "film")
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "gelu": nn.gelu, "silu": nn.silu}
@@ -56,7 +58,10 @@ class ContextEncoder(nn.Module):
         if self.kind == "none":
             return jnp.zeros(task_id.shape + (0,), jnp.float32)
         if self.kind == "task_id":
-            return nn.Embed(self.n_tasks, self.dim, name="embed")(task_id)
+            embed = nn.Embed(self.n_tasks, self.dim, name="embed")
+            if self.n_tasks == 1:  # flax broadcasts its one row to task_id.shape + (dim,), which
+                return embed(task_id[..., None])[..., 0, :]  # fails for a scalar id: give it a trailing axis
+            return embed(task_id)
         if self.kind == "one_hot":
             return jax.nn.one_hot(task_id, self.n_tasks)
         if self.kind == "descriptor":
@@ -161,12 +166,12 @@ class PolicyConfig:
 
     encoder: tuple[int, ...] = ()
     context: str = "task_id"
-    context_dim: int = 4
+    context_dim: int = bounded(4, ge=1)
     context_hidden: tuple[int, ...] = ()
     head: str = "concat"
     head_hidden: tuple[int, ...] = (32,)
     activation: str = "tanh"
-    head_penalty: float = 0.0
+    head_penalty: float = bounded(0.0, ge=0)
     linear_skip: bool = False
 
     def embeds_specialist(self) -> bool:

@@ -1,5 +1,6 @@
 """Task families. `FAMILIES` maps a config name to its builder (keyword arguments = config)."""
 
+from gensp_jax.errors import Range
 from gensp_jax.tasks.bandit import BanditEnv, BanditParams, bandit
 from gensp_jax.tasks.base import Env, TaskFamily, nearest_task, normalize_descriptor
 from gensp_jax.tasks.joint import joint2
@@ -11,9 +12,19 @@ FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit,
             "pendulum": pendulum, "cartpole": cartpole, "reacher": reacher, "reacher_multi": reacher_multi,
             "hopper": hopper, "inverted_pendulum": inverted_pendulum}
 
+# What the scalar keywords of the family builders allow (a name means the same in every family
+# that takes it), checked by the config schema before a family is built. Cost weights are > 0:
+# with lam = 0 the Riccati recursion divides by zero, with lam < 0 its "optimum" is no optimum.
+PARAMETER_RANGES = {
+    "lam": Range(gt=0), "r": Range(gt=0), "q": Range(gt=0), "noise_std": Range(ge=0), "x0_std": Range(ge=0),
+    "dt": Range(gt=0), "frame_skip": Range(ge=1), "n_heldout": Range(ge=1), "n_arms": Range(ge=1),
+}
+# Keywords holding explicit task lists: when given, at least one entry.
+TASK_LISTS = ("a_values", "heldout_a", "heldout_index", "tasks", "heldout_tasks", "reward_tables")
+
 __all__ = [
     "Env", "TaskFamily", "FamilySpec", "LinearGaussianEnv", "LinearParams", "FAMILIES",
     "scalar_linear", "joint2", "bandit", "BanditEnv", "BanditParams", "nearest_task",
     "normalize_descriptor", "pendulum", "cartpole", "reacher", "reacher_multi",
-    "hopper", "inverted_pendulum",
+    "hopper", "inverted_pendulum", "PARAMETER_RANGES", "TASK_LISTS",
 ]

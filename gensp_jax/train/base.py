@@ -79,8 +79,28 @@ def make_optimizer(lr: float, schedule: str, final_fraction: float, total_steps:
     (`skip_nonfinite`)."""
     if schedule == "cosine":
         lr = optax.cosine_decay_schedule(lr, total_steps, alpha=final_fraction)
-    inner = optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.adam(lr))
+    inner = optax.chain(clip_by_global_norm(max_grad_norm), optax.adam(lr))
     return skip_nonfinite(inner, max_consecutive_nonfinite)
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+    """`optax.clip_by_global_norm`, also where the squared norm overflows float32 although every
+    gradient is finite. There optax's clip divides by an infinite norm and every update becomes
+    0: a policy whose first rollouts grow like |a|^H (|a| = 1.2, H = 200: 7e15) never moves.
+    Such steps are clipped by the norm of g / max|g| instead (the same direction, norm
+    `max_norm`); every other step is optax's, bit for bit."""
+    plain = optax.clip_by_global_norm(max_norm)
+
+    def update(updates, state, params=None):
+        clipped, state = plain.update(updates, state, params)
+        leaves = jax.tree.leaves(updates)
+        scale = jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in leaves]))
+        unit = jnp.sqrt(sum(jnp.sum(jnp.square(x / scale)) for x in leaves))  # |g| / max|g|, in [1, sqrt(size)]
+        overflowed = ~jnp.isfinite(optax.tree.norm(updates, squared=True)) & jnp.isfinite(scale)
+        rescued = jax.tree.map(lambda x: (x / scale) / unit * max_norm, updates)
+        return optax.tree.where(overflowed, rescued, clipped), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update)
 
 
 def skip_nonfinite(inner: optax.GradientTransformation, max_consecutive: int) -> optax.GradientTransformation:

@@ -20,6 +20,7 @@ import optax
 from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
+from gensp_jax.errors import bounded
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.tasks.embodiment import vmap_over_tasks
@@ -45,19 +46,19 @@ class Demos:
 class BCConfig:
     """Validated `trainer` group for `name: bc`."""
 
-    updates: int = 500
-    lr: float = 3e-3
+    updates: int = bounded(500, ge=1)
+    lr: float = bounded(3e-3, gt=0)
     lr_schedule: str = "cosine"
-    lr_final_fraction: float = 0.01
-    max_grad_norm: float = 1.0
-    batch_size: int = 0               # records per step; 0: the whole dataset (full batch)
-    init_log_std: float = -1.0
+    lr_final_fraction: float = bounded(0.01, ge=0, le=1)
+    max_grad_norm: float = bounded(1.0, gt=0)
+    batch_size: int = bounded(0, ge=0)  # records per step; 0: the whole dataset (full batch)
+    init_log_std: float = bounded(-1.0, ge=-20, le=5)
     demos_per_task: object = 64       # an int, or a list of N ints (data-limited tasks)
-    demos_total: int = 0              # > 0: n demos split evenly, n/N per task (overrides demos_per_task)
+    demos_total: int = bounded(0, ge=0)  # > 0: n demos split evenly, n/N per task (overrides demos_per_task)
     data_seed: int = 0
     dataset: object = None            # a demos .npz to load instead of generating
     expert_run: object = None         # a finished run dir: its trained specialists are the expert
-    max_consecutive_nonfinite: int = 10
+    max_consecutive_nonfinite: int = bounded(10, ge=0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,14 +67,14 @@ class BCRLConfig(PPOConfig):
     alpha_start to alpha_end over the updates after `bc_pretrain_updates` BC-only updates."""
 
     demos_per_task: object = 64
-    demos_total: int = 0
+    demos_total: int = bounded(0, ge=0)
     data_seed: int = 0
     dataset: object = None
     expert_run: object = None
-    bc_batch_size: int = 1024
-    alpha_start: float = 1.0
-    alpha_end: float = 1.0
-    bc_pretrain_updates: int = 0
+    bc_batch_size: int = bounded(1024, ge=1)
+    alpha_start: float = bounded(1.0, ge=0)
+    alpha_end: float = bounded(1.0, ge=0)
+    bc_pretrain_updates: int = bounded(0, ge=0)
 
 
 # ----------------------------------------------------------------------------- demonstrations

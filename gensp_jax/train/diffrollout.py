@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from gensp_jax.policies.networks import head_penalty
+from gensp_jax.errors import bounded
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.train.base import Trainer, TrainState, init_policy_params, make_optimizer, nonfinite_flag
@@ -29,16 +30,16 @@ class DiffRolloutConfig:
     """Validated `trainer` group for `name: diffrollout`. `updates` and the episode counts set
     shapes and loop lengths (static); the rest are plain numbers."""
 
-    updates: int = 1000
-    lr: float = 1e-2
+    updates: int = bounded(1000, ge=1)
+    lr: float = bounded(1e-2, gt=0)
     lr_schedule: str = "cosine"
-    lr_final_fraction: float = 0.01
-    max_grad_norm: float = 1.0
+    lr_final_fraction: float = bounded(0.01, ge=0, le=1)
+    max_grad_norm: float = bounded(1.0, gt=0)
     task_sampling: str = "stratified"
-    max_consecutive_nonfinite: int = 10
+    max_consecutive_nonfinite: int = bounded(10, ge=0)
     remat: bool = False
-    unroll: int = 1
-    window: int = 0
+    unroll: int = bounded(1, ge=1)
+    window: int = bounded(0, ge=0)  # 0: full backpropagation
 
 
 def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes: int,

@@ -23,6 +23,7 @@ import optax
 from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
+from gensp_jax.errors import bounded
 from gensp_jax.policies.networks import PolicyConfig, crop_to, fits_into, head_penalty, pad_into
 from gensp_jax.sharding import is_unsharded, no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
@@ -46,31 +47,31 @@ class PPOConfig:
     bootstraps the advantages from the critic's value of the state reached (as brax's PPO
     does), so one episode's samples feed horizon / unroll_length updates."""
 
-    updates: int = 200
-    unroll_length: int = 0
-    epochs: int = 4
-    minibatches: int = 4
-    lr: float = 3e-3
+    updates: int = bounded(200, ge=1)
+    unroll_length: int = bounded(0, ge=0)  # 0: whole episodes
+    epochs: int = bounded(4, ge=1)
+    minibatches: int = bounded(4, ge=1)
+    lr: float = bounded(3e-3, gt=0)
     lr_schedule: str = "cosine"
-    lr_final_fraction: float = 0.05
-    max_grad_norm: float = 0.5
-    gae_lambda: float = 0.95
-    clip_eps: float = 0.2
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0
+    lr_final_fraction: float = bounded(0.05, ge=0, le=1)
+    max_grad_norm: float = bounded(0.5, gt=0)
+    gae_lambda: float = bounded(0.95, ge=0, le=1)
+    clip_eps: float = bounded(0.2, gt=0)
+    vf_coef: float = bounded(0.5, ge=0)
+    ent_coef: float = bounded(0.0, ge=0)
     log_std: str = "state_independent"
-    init_log_std: float = -0.5
+    init_log_std: float = bounded(-0.5, ge=-20, le=5)  # std from 2e-9 to 148
     tanh: bool = False
-    action_scale: float = 1.0
+    action_scale: float = bounded(1.0, gt=0)
     share_encoder: bool = False
     normalize_obs: bool = False
     normalize_value: bool = True
-    value_stats_decay: float = 0.9
+    value_stats_decay: float = bounded(0.9, ge=0, lt=1)
     critic_time: bool = True
-    reward_scale: float = 1.0
+    reward_scale: float = bounded(1.0, gt=0)
     advantage_norm: str = "per_task"
     task_sampling: str = "stratified"
-    max_consecutive_nonfinite: int = 10
+    max_consecutive_nonfinite: int = bounded(10, ge=0)
 
 
 @struct.dataclass
