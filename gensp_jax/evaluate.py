@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.oracles import lqr
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.tasks.embodiment import vmap_over_tasks
@@ -139,5 +140,5 @@ def oracle_expert(spec, family: TaskFamily):
     if hasattr(spec.env, "optimal_action"):
         best = jax.vmap(spec.env.optimal_action)(family.params)
         return (lambda a, obs, tid, desc, t: a), best, "optimal_action"
-    raise ValueError(f"trainer.expert_run: {spec.name} has no exact expert; name a finished run whose "
+    raise ConfigError("trainer.expert_run", f"{spec.name} has no exact expert; name a finished run whose "
                      "trained specialists record the demonstrations (or give trainer.dataset)")

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import TaskFamily
 from gensp_jax.tasks.embodiment import concat_groups, task_slice
 from gensp_jax.train.base import Trainer, TrainState, strong_types, without_rollout
@@ -54,7 +55,7 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
     def groups(family: TaskFamily):
         bounds = family.group_bounds()
         if len(bounds) != len(vmapped):
-            raise ValueError(f"family: {len(bounds)} embodiment groups need as many specialist trainers, "
+            raise ConfigError("family", f"{len(bounds)} embodiment groups need as many specialist trainers, "
                              f"got {len(vmapped)}")
         return [(vmapped[g], a, b) for g, (a, b) in enumerate(bounds) if b > a]
 

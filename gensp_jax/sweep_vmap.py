@@ -34,6 +34,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax import evaluate as ev
 from gensp_jax.oracles import lqr
 from gensp_jax.policies.distributions import Categorical, Gaussian
@@ -93,7 +94,7 @@ def pad_family(family: TaskFamily, n_max: int) -> TaskFamily:
     first N tasks is unchanged, and rho-weighted sums ignore the ghosts."""
     n = family.n_tasks
     if n > n_max:
-        raise ValueError(f"family.n_tasks: {n} exceeds the padded size {n_max}")
+        raise ConfigError("family.n_tasks", f"{n} exceeds the padded size {n_max}")
     idx = np.concatenate([np.arange(n), np.full(n_max - n, n - 1)]).astype(np.int32)
     take = lambda x: np.asarray(x)[idx]
     ghost = np.arange(n_max) >= n
@@ -115,7 +116,7 @@ def flatten_demos(demos, n_records: int) -> FlatDemos:
     task = np.broadcast_to(np.arange(n)[:, None], (n, m))[mask].astype(np.int32)
     r = task.shape[0]
     if r > n_records:
-        raise ValueError(f"trainer.demos_total: {r} records exceed the padded size {n_records}")
+        raise ConfigError("trainer.demos_total", f"{r} records exceed the padded size {n_records}")
     pad = lambda x: np.concatenate([x, np.zeros((n_records - r,) + x.shape[1:], x.dtype)])
     return FlatDemos(obs=pad(np.asarray(demos.obs)[mask]), action=pad(np.asarray(demos.action)[mask]),
                      task=pad(task), mask=pad(np.ones((r,), np.float32)))

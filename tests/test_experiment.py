@@ -398,3 +398,19 @@ def test_nonfinite_state_is_named_and_never_checkpointed(tmp_path, capsys, monke
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "generalist" in err and "specialist 1" in err and "specialist 0" not in err
     assert not os.path.exists(run_dir / "checkpoints") or not os.listdir(run_dir / "checkpoints")
+
+
+def test_a_users_config_directory_joins_the_search_path(tmp_path, monkeypatch, cache_dir):
+    """`hydra.searchpath=[file://DIR]`: an experiment of the user's own (in DIR/experiment/) is a
+    known option, composes over the package's groups and trains."""
+    (tmp_path / "mine" / "experiment").mkdir(parents=True)
+    (tmp_path / "mine" / "experiment" / "three_tasks.yaml").write_text(
+        "# @package _global_\nname: three_tasks\nfamily:\n  n_tasks: 3\n")
+    run_dir = tmp_path / "run"
+    monkeypatch.setattr(sys, "argv", ["gensp-train", f"hydra.searchpath=[file://{tmp_path / 'mine'}]",
+                                      "experiment=three_tasks", *TINY, f"run.compilation_cache={cache_dir}",
+                                      f"run_dir={run_dir}"])
+    cli.train_main()
+    report = json.load(open(run_dir / "report.json"))
+    assert report["n_tasks"] == 3 and json.load(open(run_dir / "config.json"))["name"] == "three_tasks"
+    assert "three_tasks" in cli.config_groups(cli.search_dirs([f"hydra.searchpath=[{tmp_path / 'mine'}]"]))["experiment"]

@@ -30,17 +30,18 @@ from typing import Any
 import numpy as np
 
 from gensp_jax.deploy.compare import Estimate, TaskSet, describe, interval
+from gensp_jax.configs import CONFIG_DIR
 from gensp_jax.errors import ConfigError
 
 CRITERIA = ("worst_case_floor", "data_scarcity", "dynamics_similarity", "mean_regret")
 PLANS = ("generalist", "specialists", "hybrid")
 # Beside the Hydra groups, not one of them: the router's config is not part of a training run's.
-DEFAULTS_PATH = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "configs", "deploy.yaml"))
+DEFAULTS_PATH = os.path.join(CONFIG_DIR, "deploy.yaml")
 
 
 @dataclasses.dataclass(frozen=True)
 class RouterConfig:
-    """Thresholds (documented in `configs/deploy.yaml`, the same defaults) and the
+    """Thresholds (documented in `gensp_jax/configs/deploy.yaml`, the same defaults) and the
     per-task facts: `floor`, `safety`, `data` are one value for all tasks or one per task."""
 
     max_regret_rel: float = 0.05
@@ -105,7 +106,7 @@ def validate_router_config(values: dict) -> RouterConfig:
 
 
 def load_router_config(overrides: list[str] = (), path: str | None = None) -> RouterConfig:
-    """Defaults from `configs/deploy.yaml`, then the YAML at `path`, then dotted
+    """Defaults from `gensp_jax/configs/deploy.yaml`, then the YAML at `path`, then dotted
     `overrides` (`deploy.KEY=VALUE` or `KEY=VALUE`, values parsed as YAML)."""
     import yaml
     from omegaconf import OmegaConf

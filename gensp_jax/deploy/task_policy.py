@@ -277,7 +277,7 @@ def check_descriptor_scaling(family, loc, scale) -> None:
     z = (np.asarray(family.raw_descriptor, np.float64) - loc) / scale
     err = float(np.max(np.abs(z - np.asarray(family.descriptor, np.float64)), initial=0.0))
     if err > 1e-4:
-        raise ValueError(f"family.descriptor: not the standardized raw descriptor (max deviation {err:.3g}); "
+        raise ConfigError("family.descriptor", f"not the standardized raw descriptor (max deviation {err:.3g}); "
                          "TaskPolicy needs the family's normalize_descriptor map")
 
 

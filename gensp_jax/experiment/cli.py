@@ -18,7 +18,8 @@ import os
 import signal
 import sys
 
-CONFIG_DIR = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "configs"))
+from gensp_jax.configs import CONFIG_DIR, config_groups, search_dirs  # noqa: F401 (re-exported)
+
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 REQUIRED_GROUPS = ("family", "policy", "trainer")
@@ -72,19 +73,9 @@ def guarded(main):
     return run
 
 
-def config_groups() -> dict[str, list[str]]:
-    """Config groups under `configs/` and their options (file names without .yaml)."""
-    groups = {}
-    for group in sorted(os.listdir(CONFIG_DIR)):
-        path = os.path.join(CONFIG_DIR, group)
-        if os.path.isdir(path):
-            groups[group] = sorted(f[:-5] for f in os.listdir(path) if f.endswith(".yaml"))
-    return groups
-
-
 def check_group_overrides(args: list[str]) -> None:
     """`family=foo` for a missing option: one clear line instead of Hydra's multi-line error."""
-    groups = config_groups()
+    groups = config_groups(search_dirs(args))
     for arg in args:
         key, eq, value = arg.lstrip("+~").partition("=")
         if eq and key in REQUIRED_GROUPS and value == "null":
@@ -126,7 +117,7 @@ def compose(overrides: list[str]):
         if text.startswith("Could not override '"):
             key = text.split("'")[1]
             group = key.split(".")[0]
-            fail(f"{key}: unknown key; the keys of '{group}' are in configs/{group}/*.yaml or config.yaml")
+            fail(f"{key}: unknown key; the keys of '{group}' are in {CONFIG_DIR}/{group}/*.yaml or config.yaml")
         fail(text)
 
 

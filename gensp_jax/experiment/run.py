@@ -78,41 +78,31 @@ def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
                 tuple(make_diffrollout(cfg.trainer, m, cfg.policy.build(m.act_dim, n, specialist=True),
                                        b.specialist_episodes, weight, lanes_spec) for m in members))
     make = {"ppo": ppo.make_ppo, "bc_rl": bc.make_bc_rl}.get(name)
-    try:
-        if make is not None:
-            return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
-                    tuple(make(cfg.trainer, m, cfg.policy, n, b.specialist_episodes, specialist=True,
-                               shard_lanes=lanes_spec) for m in members))
-        return (bc.make_bc(cfg.trainer, env, cfg.policy, n),
-                tuple(bc.make_bc(cfg.trainer, m, cfg.policy, n, True) for m in members))
-    except ValueError as e:  # shape constraints the schema cannot see (minibatches vs batch)
-        field, _, message = str(e).partition(": ")
-        raise ConfigError(field, message) from None
-
-
+    if make is not None:  # shape constraints the schema cannot see (minibatches vs batch) raise ConfigError
+        return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
+                tuple(make(cfg.trainer, m, cfg.policy, n, b.specialist_episodes, specialist=True,
+                           shard_lanes=lanes_spec) for m in members))
+    return (bc.make_bc(cfg.trainer, env, cfg.policy, n),
+            tuple(bc.make_bc(cfg.trainer, m, cfg.policy, n, True) for m in members))
 def attach_demos(cfg: ExperimentConfig, spec: FamilySpec):
     """The training family with the expert's demonstrations (BC, BC+RL), and their metadata."""
     from gensp_jax.train import bc
 
     t = cfg.trainer
-    try:
-        if t.dataset:
-            demos, meta = bc.load_demos(t.dataset, spec.train.n_tasks)
+    if t.dataset:
+        demos, meta = bc.load_demos(t.dataset, spec.train.n_tasks)
+    else:
+        counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks, t.demos_total)
+        if t.expert_run:
+            policy_fn, params, expert, record_family = specialist_expert(t.expert_run, spec)
         else:
-            counts = bc.demos_counts(t.demos_per_task, spec.train.n_tasks, t.demos_total)
-            if t.expert_run:
-                policy_fn, params, expert, record_family = specialist_expert(t.expert_run, spec)
-            else:
-                (policy_fn, params, expert), record_family = ev.oracle_expert(spec, spec.train), spec.train
-            obs, actions = bc.record_expert(spec.env, policy_fn, params, record_family, max(counts),
-                                            jax.random.PRNGKey(t.data_seed))
-            demos = bc.demos_from_episodes(obs, actions, counts)
-            meta = {"family": spec.name, "n_tasks": spec.train.n_tasks, "obs_dim": spec.env.obs_dim,
-                    "act_dim": spec.env.act_dim, "horizon": spec.env.horizon, "demos_per_task": counts,
-                    "expert": expert, "data_seed": t.data_seed}
-    except (ValueError, OSError) as e:
-        field, _, message = str(e).partition(": ")
-        raise ConfigError(field if message else "trainer.dataset", message or str(e)) from None
+            (policy_fn, params, expert), record_family = ev.oracle_expert(spec, spec.train), spec.train
+        obs, actions = bc.record_expert(spec.env, policy_fn, params, record_family, max(counts),
+                                        jax.random.PRNGKey(t.data_seed))
+        demos = bc.demos_from_episodes(obs, actions, counts)
+        meta = {"family": spec.name, "n_tasks": spec.train.n_tasks, "obs_dim": spec.env.obs_dim,
+                "act_dim": spec.env.act_dim, "horizon": spec.env.horizon, "demos_per_task": counts,
+                "expert": expert, "data_seed": t.data_seed}
     return spec.train.replace(data=demos), meta
 
 
@@ -123,13 +113,13 @@ def specialist_expert(run_dir: str, spec: FamilySpec):
     try:
         exp, state, step, _ = restore_run(run_dir)
     except ConfigError as e:
-        raise ValueError(f"trainer.expert_run: {str(e).partition(': ')[2]}") from None
+        raise ConfigError("trainer.expert_run", e.message) from None
     theirs, ours = exp.spec.train, spec.train
     same = (exp.spec.name == spec.name and theirs.n_tasks == ours.n_tasks and all(
         np.allclose(np.asarray(a), np.asarray(b)) for a, b in zip(jax.tree.leaves(theirs.params),
                                                                    jax.tree.leaves(ours.params))))
     if not same:
-        raise ValueError(f"trainer.expert_run: {run_dir} trained {exp.spec.name} with N={theirs.n_tasks} on "
+        raise ConfigError("trainer.expert_run", f"{run_dir} trained {exp.spec.name} with N={theirs.n_tasks} on "
                          f"other task parameters; it must be a run on this family's training tasks")
     family = ours.replace(task_ids=jnp.zeros_like(ours.task_ids))
     return (ev.trainer_policy_fn(exp.specialist.act), policy_state(state.specialists),
@@ -144,6 +134,17 @@ def build_layout(cfg: ExperimentConfig, spec: FamilySpec) -> sharding.Layout:
         sharding.check_divisible(layout, cfg.budget.generalist_episodes, cfg.budget.specialist_episodes, field,
                                  lane_steps(cfg.trainer, spec.env.horizon), getattr(cfg.trainer, "minibatches", None))
     return layout
+
+
+def build_family(cfg: ExperimentConfig) -> FamilySpec:
+    """The configured family. Its builder raises `ConfigError` for values it alone can judge (a
+    reward table of the wrong shape); any other `ValueError` of a builder is about its values."""
+    try:
+        return FAMILIES[cfg.family](**cfg.family_kwargs)
+    except ConfigError:
+        raise
+    except ValueError as e:
+        raise ConfigError("family", str(e)) from None
 
 
 def check_memory(cfg: ExperimentConfig, spec: FamilySpec | None = None, training: bool = True) -> None:
@@ -167,11 +168,7 @@ def build(cfg: ExperimentConfig, for_training: bool = True) -> Experiment:
     """Everything `cfg` describes. `for_training=False` (a finished run restored for
     evaluation): no training-size check, and BC's demonstrations are not recorded or loaded."""
     check_memory(cfg, training=for_training)
-    try:
-        spec = FAMILIES[cfg.family](**cfg.family_kwargs)
-    except ValueError as e:  # e.g. reward tables of the wrong shape
-        field, _, message = str(e).partition(": ")
-        raise ConfigError(field if message else "family", message or str(e)) from None
+    spec = build_family(cfg)
     check_memory(cfg, spec, training=for_training)
     layout = build_layout(cfg, spec)
     gen, specialists = build_trainers(cfg, spec, layout)

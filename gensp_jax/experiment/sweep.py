@@ -1,6 +1,6 @@
 """Sweeps over N, seeds, the data budget n and any other config key: expand, plan, run, resume.
 
-A sweep is a Hydra grid: `hydra.sweeper.params` of a `configs/experiment/sweep_*.yaml` (the
+A sweep is a Hydra grid: `hydra.sweeper.params` of a `gensp_jax/configs/experiment/sweep_*.yaml` (the
 same file `gensp-train -m` reads, so Hydra's launchers, submitit for SLURM included, run it
 point by point with no code change), plus any `key=a,b,c` given on the command line. Every
 point is a complete run directory `SWEEP_DIR/<key=value,...>/` (config.json, metrics.jsonl,
@@ -35,7 +35,6 @@ from gensp_jax import evaluate as ev
 from gensp_jax import sweep_vmap as sv
 from gensp_jax.experiment import run as run_mod
 from gensp_jax.experiment.config import ConfigError, ExperimentConfig, training_identity, validate
-from gensp_jax.tasks import FAMILIES
 
 PATHS = ("auto", "sequential")
 MAX_PAD_RATIO = 2.0  # records of the largest / smallest data budget padded into one program
@@ -81,7 +80,7 @@ def _hydra_compose(overrides: Sequence[str], return_hydra_config: bool = False):
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    from gensp_jax.experiment.cli import CONFIG_DIR
+    from gensp_jax.configs import CONFIG_DIR
 
     try:
         with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
@@ -90,7 +89,7 @@ def _hydra_compose(overrides: Sequence[str], return_hydra_config: bool = False):
         text = str(e).splitlines()[0]
         if text.startswith("Could not override '"):
             key = text.split("'")[1]
-            raise ConfigError(key, "unknown key; the keys of each group are in configs/<group>/*.yaml or config.yaml") from None
+            raise ConfigError(key, f"unknown key; the keys of each group are in {CONFIG_DIR}/<group>/*.yaml or config.yaml") from None
         raise ConfigError("overrides", text) from None
 
 
@@ -181,11 +180,7 @@ def demo_records(cfg: ExperimentConfig, spec) -> tuple[int, int]:
     if cfg.trainer.dataset:
         demos, _ = bc.load_demos(cfg.trainer.dataset, spec.train.n_tasks)
         return int(np.sum(demos.mask)), int(demos.mask.shape[1])
-    try:
-        counts = bc.demos_counts(cfg.trainer.demos_per_task, spec.train.n_tasks, cfg.trainer.demos_total)
-    except ValueError as e:
-        field, _, message = str(e).partition(": ")
-        raise ConfigError(field, message) from None
+    counts = bc.demos_counts(cfg.trainer.demos_per_task, spec.train.n_tasks, cfg.trainer.demos_total)
     return sum(counts) * spec.env.horizon, max(counts) * spec.env.horizon
 
 
@@ -205,11 +200,7 @@ def signature(point: SweepPoint) -> tuple[dict, dict]:
     for key in sv.TRACED_TRAINER_FIELDS + ("data_seed", "demos_per_task", "demos_total", "dataset"):
         if key in trainer:
             traced[f"trainer.{key}"] = trainer.pop(key)
-    try:
-        spec = FAMILIES[cfg.family](**cfg.family_kwargs)
-    except ValueError as e:
-        field, _, message = str(e).partition(": ")
-        raise ConfigError(field if message else "family", message or str(e)) from None
+    spec = run_mod.build_family(cfg)
     flat = flat_bc_applies(cfg)
     static = {**ident, "env": repr(spec.env), "family_name": cfg.family,
               "chunk_updates": cfg.run.chunk_updates, "eval": dataclasses.asdict(cfg.eval),
@@ -382,7 +373,7 @@ def _run_single(point: SweepPoint, log) -> str:
 
 
 def _write_heldout_alone(point: SweepPoint) -> None:
-    if FAMILIES[point.cfg.family](**point.cfg.family_kwargs).heldout.n_tasks:
+    if run_mod.build_family(point.cfg).heldout.n_tasks:
         run_mod.evaluate_run(point.run_dir, "heldout")
 
 
@@ -393,7 +384,7 @@ def build_group(group: Group) -> list:
     the ones `run.build` records alone (the PRNG splits are prefix-consistent)."""
     specs = []
     for p in group.points:
-        specs.append(FAMILIES[p.cfg.family](**p.cfg.family_kwargs))
+        specs.append(run_mod.build_family(p.cfg))
     demos = [None] * len(specs)
     cfg0 = group.points[0].cfg
     if cfg0.trainer_name in ("bc", "bc_rl") and not any(p.cfg.trainer.dataset or p.cfg.trainer.expert_run

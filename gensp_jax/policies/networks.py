@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from gensp_jax.errors import bounded
+from gensp_jax.errors import ConfigError, bounded
 
 CONTEXTS = ("none", "task_id", "one_hot", "descriptor")
 HEADS = ("concat", "multihead", "film")
@@ -66,7 +66,7 @@ class ContextEncoder(nn.Module):
             return jax.nn.one_hot(task_id, self.n_tasks)
         if self.kind == "descriptor":
             return MLP(tuple(self.hidden), self.activation, out=self.dim, name="mlp")(descriptor)
-        raise ValueError(f"policy.context: unknown {self.kind!r}; allowed: {', '.join(CONTEXTS)}")
+        raise ConfigError("policy.context", f"unknown {self.kind!r}; allowed: {', '.join(CONTEXTS)}")
 
 
 class PolicyNet(nn.Module):
@@ -148,7 +148,7 @@ class PolicyNet(nn.Module):
                 (self.n_tasks, h.shape[-1], out_dim))
             b = self.param(f"{prefix}heads_b", nn.initializers.zeros, (self.n_tasks, out_dim))
             return jnp.einsum("...f,...fa->...a", h, jnp.asarray(w)[task_id]) + jnp.asarray(b)[task_id]
-        raise ValueError(f"policy.head: unknown {self.head!r}; allowed: {', '.join(HEADS)}")
+        raise ConfigError("policy.head", f"unknown {self.head!r}; allowed: {', '.join(HEADS)}")
 
 
 def head_penalty(params) -> jax.Array:
@@ -162,7 +162,7 @@ def head_penalty(params) -> jax.Array:
 
 @dataclasses.dataclass(frozen=True)
 class PolicyConfig:
-    """Validated `policy` config group (see `configs/policy/*.yaml`)."""
+    """Validated `policy` config group (see `gensp_jax/configs/policy/*.yaml`)."""
 
     encoder: tuple[int, ...] = ()
     context: str = "task_id"

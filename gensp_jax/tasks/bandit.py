@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import make_family
 from gensp_jax.tasks.linear import FamilySpec
 
@@ -67,7 +68,7 @@ def bandit(n_tasks: int = 2, n_arms: int = 2, reward_tables=None, noise_std: flo
     The descriptor is the task's reward table; the held-out split is the training tasks."""
     table = default_tables(n_tasks, n_arms) if reward_tables is None else np.asarray(reward_tables, np.float32)
     if table.shape != (n_tasks, n_arms):
-        raise ValueError(f"family.reward_tables: shape {table.shape}, expected ({n_tasks}, {n_arms})")
+        raise ConfigError("family.reward_tables", f"shape {table.shape}, expected ({n_tasks}, {n_arms})")
     params = BanditParams(rewards=table, noise_std=np.full((n_tasks,), noise_std, np.float32))
     names = tuple(f"r{k}" for k in range(n_arms))
     family = make_family(params, table, table, np.arange(n_tasks), names)

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import Env, TaskFamily
 
 
@@ -134,7 +135,7 @@ def embodiment_groups(env: Env, family: TaskFamily) -> tuple[Group, ...]:
     if members is None:
         return (Group(0, env, 0, family.n_tasks),)
     if family.groups is None or len(family.groups) != len(members):
-        raise ValueError(f"family: {len(members)} embodiments need TaskFamily.groups of {len(members)} counts, "
+        raise ConfigError("family", f"{len(members)} embodiments need TaskFamily.groups of {len(members)} counts, "
                          f"got {family.groups}")
     return tuple(Group(g, members[g], a, b) for g, (a, b) in enumerate(family.group_bounds()) if b > a)
 

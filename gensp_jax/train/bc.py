@@ -20,7 +20,7 @@ import optax
 from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
-from gensp_jax.errors import bounded
+from gensp_jax.errors import ConfigError, bounded
 from gensp_jax.policies.networks import PolicyConfig, head_penalty
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.tasks.embodiment import vmap_over_tasks
@@ -85,12 +85,12 @@ def demos_counts(demos_per_task, n_tasks: int, demos_total: int = 0) -> list[int
     the lesson's fixed budget; N must divide it), else `demos_per_task` (an int or N ints)."""
     if demos_total:
         if demos_total < 0 or demos_total % n_tasks:
-            raise ValueError(f"trainer.demos_total: {demos_total} does not split evenly over n_tasks={n_tasks}; "
+            raise ConfigError("trainer.demos_total", f"{demos_total} does not split evenly over n_tasks={n_tasks}; "
                              f"use a positive multiple of {n_tasks} (or 0 to use demos_per_task)")
         return [demos_total // n_tasks] * n_tasks
     counts = [int(demos_per_task)] * n_tasks if np.ndim(demos_per_task) == 0 else [int(c) for c in demos_per_task]
     if len(counts) != n_tasks or min(counts) <= 0:
-        raise ValueError(f"trainer.demos_per_task: need a positive int or {n_tasks} positive ints, got {demos_per_task!r}")
+        raise ConfigError("trainer.demos_per_task", f"need a positive int or {n_tasks} positive ints, got {demos_per_task!r}")
     return counts
 
 
@@ -149,15 +149,21 @@ def save_demos(path: str, demos: Demos, meta: dict, robot=None) -> None:
 
 
 def load_demos(path: str, n_tasks: int | None = None) -> tuple[Demos, dict]:
-    """Inverse of `save_demos` (checks format and version; `n_tasks` must match if given)."""
-    with np.load(path) as f:
-        meta = json.loads(str(f["meta"]))
-        if meta.get("format") != DEMOS_FORMAT or meta.get("version") != DEMOS_VERSION:
-            raise ValueError(f"trainer.dataset: {path} is not a {DEMOS_FORMAT} v{DEMOS_VERSION} file")
-        task, record, obs, action = f["task"], f["record"], f["obs"], f["action"]
+    """Inverse of `save_demos` (checks format and version; `n_tasks` must match if given). The
+    file is data: no pickled object in it is ever loaded (`np.load`'s default)."""
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            meta = json.loads(str(f["meta"]))
+            if not isinstance(meta, dict) or meta.get("format") != DEMOS_FORMAT or meta.get("version") != DEMOS_VERSION:
+                raise ConfigError("trainer.dataset", f"{path} is not a {DEMOS_FORMAT} v{DEMOS_VERSION} file")
+            task, record, obs, action = f["task"], f["record"], f["obs"], f["action"]
+    except ConfigError:
+        raise
+    except (OSError, ValueError, KeyError) as e:  # missing, not an .npz, a pickled array, a key short
+        raise ConfigError("trainer.dataset", f"{path} cannot be read as a {DEMOS_FORMAT} file ({e})") from None
     N = meta["n_tasks"]
     if n_tasks is not None and n_tasks != N:
-        raise ValueError(f"trainer.dataset: {path} holds {N} tasks, the family has {n_tasks}")
+        raise ConfigError("trainer.dataset", f"{path} holds {N} tasks, the family has {n_tasks}")
     M = int(record.max()) + 1
     out_obs = np.zeros((N, M) + obs.shape[1:], obs.dtype)
     out_act = np.zeros((N, M) + action.shape[1:], action.dtype)

@@ -23,7 +23,7 @@ import optax
 from flax import struct
 
 from gensp_jax.policies.distributions import Categorical, Gaussian
-from gensp_jax.errors import bounded
+from gensp_jax.errors import ConfigError, bounded
 from gensp_jax.policies.networks import PolicyConfig, crop_to, fits_into, head_penalty, pad_into
 from gensp_jax.sharding import is_unsharded, no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
@@ -360,7 +360,7 @@ class Collector:
     def open(self, groups, family: TaskFamily, key, carry: RolloutCarry | None) -> Segment:
         """The segment's start: fresh episodes drawn from `key` (`carry` None), else `carry`'s."""
         if (carry is None) != (self.cfg.unroll_length == 0):
-            raise ValueError(f"trainer.unroll_length: {self.cfg.unroll_length} plays segments of episodes carried "
+            raise ConfigError("trainer.unroll_length", f"{self.cfg.unroll_length} plays segments of episodes carried "
                              f"between updates (the TrainState's rollout); 0 plays whole episodes, without")
         key_tasks, key_reset, key_steps = jax.random.split(key, 3)
         if carry is None:
@@ -586,13 +586,13 @@ def make_ppo(cfg: PPOConfig, env: Env, policy: PolicyConfig, n_tasks: int, episo
         optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction, cfg.updates * steps_per_update,
                                    cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
     if cfg.unroll_length < 0 or (cfg.unroll_length and env.horizon % cfg.unroll_length):
-        raise ValueError(f"trainer.unroll_length: {cfg.unroll_length} must be 0 (whole episodes) or divide "
+        raise ConfigError("trainer.unroll_length", f"{cfg.unroll_length} must be 0 (whole episodes) or divide "
                          f"the horizon {env.horizon}")
     collector = Collector(env, apply, dist, episodes, cfg, shard_lanes)
     length = collector.length
     n_samples = length * episodes
     if n_samples % cfg.minibatches:
-        raise ValueError(f"trainer.minibatches: {cfg.minibatches} must divide steps x episodes per update = "
+        raise ConfigError("trainer.minibatches", f"{cfg.minibatches} must divide steps x episodes per update = "
                          f"{length} x {episodes} = {n_samples}")
 
     def init(key, family: TaskFamily) -> TrainState:

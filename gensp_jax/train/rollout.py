@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.tasks.embodiment import concat_groups, embodiment_groups
 
@@ -85,7 +86,7 @@ def lane_groups(env: Env, family: TaskFamily, n_lanes: int) -> tuple[LaneGroup, 
     for g in groups:
         share = n_lanes * (g.stop - g.start)
         if share % n:
-            raise ValueError(f"budget: {n_lanes} episodes per update do not split over the embodiments in "
+            raise ConfigError("budget", f"{n_lanes} episodes per update do not split over the embodiments in "
                              f"proportion to their task counts {family.groups}; use a multiple of {n}")
         out.append(LaneGroup(g.index, g.env, g.start, g.stop, lane, lane + share // n))
         lane += share // n

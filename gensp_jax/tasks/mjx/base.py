@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from gensp_jax.errors import ConfigError
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
@@ -47,7 +48,7 @@ def load_mj_model(xml_name: str):
 
     path = os.path.join(ASSETS, xml_name)
     if not os.path.exists(path):
-        raise ValueError(f"family.xml: no shipped model {xml_name!r}; "
+        raise ConfigError("family.xml", f"no shipped model {xml_name!r}; "
                          f"allowed: {', '.join(sorted(os.listdir(ASSETS)))}")
     return mujoco.MjModel.from_xml_path(path)
 
@@ -188,11 +189,11 @@ def uniform(key, low, high, shape=()) -> jax.Array:
 def check_range(field: str, values, positive: bool = True) -> tuple[float, float]:
     """A `[low, high]` config range, validated (one line naming the field)."""
     if not isinstance(values, (list, tuple)) or len(values) != 2:
-        raise ValueError(f"family.{field}: must be a [low, high] list, got {values!r}")
+        raise ConfigError(f"family.{field}", f"must be a [low, high] list, got {values!r}")
     lo, hi = float(values[0]), float(values[1])
     if not lo <= hi or (positive and lo <= 0) or (not positive and lo < 0):
         bound = "0 < low <= high" if positive else "0 <= low <= high"
-        raise ValueError(f"family.{field}: need {bound}, got {list(values)!r}")
+        raise ConfigError(f"family.{field}", f"need {bound}, got {list(values)!r}")
     return lo, hi
 
 
@@ -209,7 +210,7 @@ def explicit_tasks(field: str, rows, n_cols: int) -> np.ndarray:
     """`[M, C]` from a config list of M rows of C numbers."""
     arr = np.asarray(rows, np.float64)
     if arr.ndim != 2 or arr.shape[1] != n_cols or arr.shape[0] == 0:
-        raise ValueError(f"family.{field}: must be a list of rows of {n_cols} numbers, got shape {arr.shape}")
+        raise ConfigError(f"family.{field}", f"must be a list of rows of {n_cols} numbers, got shape {arr.shape}")
     return arr
 
 

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.mjx.base import (
     check_range, device_arrays, explicit_tasks, host_arrays, physics_spec, sample_tasks,
 )
@@ -87,7 +88,7 @@ def brax_env(name: str, solver_iterations: int | None = None, ls_iterations: int
     contact and limit forces may differ."""
     for field, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations)):
         if value is not None and not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
-            raise ValueError(f"family.{field}: must be a positive integer or null, got {value!r}")
+            raise ConfigError(f"family.{field}", f"must be a positive integer or null, got {value!r}")
     with contextlib.redirect_stdout(io.StringIO()):
         from brax import envs
         env = envs.get_environment(name, backend="mjx", **kwargs)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
     MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks, uniform,
@@ -80,7 +81,7 @@ def cartpole(
     """N cart-poles with (pole_length, pole_mass, cart_mass) drawn uniformly from the ranges;
     `tasks` / `heldout_tasks` (rows of those three) override the draws. Descriptor: the three."""
     if start not in STARTS:
-        raise ValueError(f"family.start: unknown {start!r}; allowed: {', '.join(STARTS)}")
+        raise ConfigError("family.start", f"unknown {start!r}; allowed: {', '.join(STARTS)}")
     ranges = [check_range("pole_length", pole_length), check_range("pole_mass", pole_mass),
               check_range("cart_mass", cart_mass)]
     train = sample_tasks(ranges, n_tasks, seed) if tasks is None else explicit_tasks("tasks", tasks, 3)

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
     MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks, uniform,
@@ -85,7 +86,7 @@ def pendulum(
     `tasks` (rows [mass, length, damping]) overrides the draw, `heldout_tasks` the held-out
     draw (`n_heldout` tasks from the same ranges, seed + 1). Descriptor: [mass, length, damping]."""
     if start not in STARTS:
-        raise ValueError(f"family.start: unknown {start!r}; allowed: {', '.join(STARTS)}")
+        raise ConfigError("family.start", f"unknown {start!r}; allowed: {', '.join(STARTS)}")
     ranges = [check_range("mass", mass), check_range("length", length), check_range("damping", damping, positive=False)]
     train = sample_tasks(ranges, n_tasks, seed) if tasks is None else explicit_tasks("tasks", tasks, 3)
     held = (sample_tasks(ranges, n_heldout, seed + 1) if heldout_tasks is None

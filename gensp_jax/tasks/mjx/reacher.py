@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import make_family, nearest_task
 from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv
 from gensp_jax.tasks.linear import FamilySpec
@@ -93,7 +94,7 @@ class ReacherEnv(MJXEnv):
 
 def reacher_env(n_links: int, horizon: int, gamma: float, frame_skip: int) -> ReacherEnv:
     if n_links not in (2, 3):
-        raise ValueError(f"family.n_links: {n_links!r}; allowed: 2, 3")
+        raise ConfigError("family.n_links", f"{n_links!r}; allowed: 2, 3")
     return ReacherEnv(n_links=n_links, xml=f"reacher{n_links}.xml", obs_dim=3 * n_links + 2,
                       act_dim=n_links, horizon=int(horizon), discount=float(gamma), frame_skip=int(frame_skip))
 
@@ -124,7 +125,7 @@ def reacher_names(k: int) -> tuple[str, ...]:
 def check_reacher_ranges(lengths, masses, target_radius):
     ranges = check_range("lengths", lengths), check_range("masses", masses), check_range("target_radius", target_radius)
     if ranges[2][1] > 1.0:
-        raise ValueError(f"family.target_radius: fractions of the reach must be <= 1, got {list(target_radius)!r}")
+        raise ConfigError("family.target_radius", f"fractions of the reach must be <= 1, got {list(target_radius)!r}")
     return ranges
 
 
@@ -182,10 +183,10 @@ def reacher_multi(
     with the nearest training task of the same arm."""
     links = tuple(int(k) for k in links)
     if len(links) < 2 or len(set(links)) != len(links) or any(k not in (2, 3) for k in links):
-        raise ValueError(f"family.links: need at least two distinct arms from 2, 3; got {list(links)!r}")
+        raise ConfigError("family.links", f"need at least two distinct arms from 2, 3; got {list(links)!r}")
     for field, n in (("n_tasks", n_tasks), ("n_heldout", n_heldout)):
         if n % len(links):
-            raise ValueError(f"family.{field}: {n} does not split evenly over the {len(links)} arms {list(links)}")
+            raise ConfigError(f"family.{field}", f"{n} does not split evenly over the {len(links)} arms {list(links)}")
     lengths, masses, target_radius = check_reacher_ranges(lengths, masses, target_radius)
     k_max = max(links)
     members = tuple(PaddedEnv(reacher_env(k, horizon, gamma, frame_skip), obs_dim=3 * k_max + 2, act_dim=k_max,
