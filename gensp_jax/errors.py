@@ -72,13 +72,16 @@ def check_range(field: str, value, allowed: Range | None = None):
     return value
 
 
-def check_finite_tree(field: str, value) -> None:
-    """Every float inside `value` (numbers, lists, dicts of them) is finite."""
+def check_finite_tree(field: str, value, in_list: bool = False) -> None:
+    """Every float inside `value` (numbers, lists, dicts of them) is finite, and every entry of
+    a list is a number or a list (a `null` or a word in a list of task values is refused)."""
     if isinstance(value, float) and not math.isfinite(value):
         raise ConfigError(field, f"must be finite, got {value!r}")
+    if in_list and not (is_number(value) or isinstance(value, (list, tuple))):
+        raise ConfigError(field, f"must be a number, got {value!r}")
     if isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
-            check_finite_tree(f"{field}[{i}]", v)
+            check_finite_tree(f"{field}[{i}]", v, in_list=True)
     elif isinstance(value, dict):
         for k, v in value.items():
             check_finite_tree(f"{field}.{k}", v)

@@ -13,6 +13,7 @@ import hashlib
 import json
 import os
 import pickle
+import re
 import shutil
 import signal
 import subprocess
@@ -110,6 +111,14 @@ BAD_VALUES = [
     (["trainer=null"], "trainer: a run needs one; allowed:"),
     (["+seeed=1"], "seeed: unknown key; allowed: name, seed"),
     (["family.a_values=[1,2"], "error: "),
+    (["family=pendulum", "family.mass=[null,1]"], "family.mass[0]: must be a number, got None"),
+    (["family.a_values=[null,1.0]"], "family.a_values[0]: must be a number, got None"),
+    (["family.a_values=[abc]"], "family.a_values[0]: must be a number, got 'abc'"),
+    (["family=pendulum", "family.seed=-1"], "family.seed: must be in [0,"),
+    (["run.compilation_cache=123"], "run.compilation_cache: must be a path or null, got 123"),
+    (["seed=18446744073709551616"], "seed: must be an integer in [0, 2**63)"),
+    (["eval.seed=18446744073709551616"], "eval.seed: must fit in 64 bits"),
+    (["trainer=bc", "trainer.data_seed=-1"], "trainer.data_seed: must be in [0,"),
 ]
 
 
@@ -149,6 +158,12 @@ def test_unusable_paths_are_one_line(lab, tmp_path):
         (("gensp-eval", lab, "--episodes", "1"), ["--episodes: must be an integer >= 2"]),
         (("gensp-compare", lab, "--out", a_file), ["--out:", "is a file"]),
     ]
+    cases += [(("gensp-eval",), ["gensp-eval: the following arguments are required: run_dir"]),
+              (("gensp-eval", lab, "--episodes", "abc"), ["gensp-eval: argument --episodes: invalid int value"]),
+              (("gensp-compare", lab, "--seed", "-1"), ["--seed: must be an integer >= 0"]),
+              (("gensp-export", lab, "--opset", "abc"), ["gensp-export: argument --opset: invalid int value"]),
+              (("gensp-sweep", "--bogus"), ["gensp-sweep: unrecognized arguments: --bogus"]),
+              (("gensp-sweep-report",), ["gensp-sweep-report: the following arguments are required"])]
     bad_yaml = tmp_path / "bad.yaml"
     bad_yaml.write_text("thresholds: [1, 2\n  : :\n")
     cases.append((("gensp-compare", lab, "--deploy-config", bad_yaml), ["--deploy-config:", "not valid YAML"]))
@@ -156,6 +171,47 @@ def test_unusable_paths_are_one_line(lab, tmp_path):
         assert_one_line(script(*args), 2, *needles)
     assert checksums(lab) == before
     assert sorted(os.listdir(tmp_path)) == ["a_file", "bad.yaml"]
+
+
+def test_damaged_run_directories_are_one_line(lab, tmp_path, caches):
+    """A config.json nested 10^5 deep, a `.lock` planted as a link to a path outside the run, and
+    a run whose config.json is gone while its checkpoints stay: one line each, nothing created
+    outside the run, nothing of the run rewritten."""
+    deep = copy_run(lab, tmp_path / "deep")
+    (deep / "config.json").write_text("[" * 100000 + "]" * 100000)
+    assert_one_line(script("gensp-eval", deep), 2, "config.json is not valid JSON")
+    linked = copy_run(lab, tmp_path / "linked")
+    os.remove(linked / ".lock")
+    os.symlink(tmp_path / "planted_by_lock", linked / ".lock")
+    assert_one_line(script("gensp-eval", linked), 2, ".lock cannot be the lock file")
+    assert not os.path.lexists(tmp_path / "planted_by_lock")
+    orphan = copy_run(lab, tmp_path / "orphan")
+    os.remove(orphan / "config.json")
+    before = checksums(orphan)
+    assert_one_line(script("gensp-train", *TINY, *caches, f"run_dir={orphan}"), 2, "holds checkpoints but no config.json")
+    assert checksums(orphan) == before
+
+
+def test_a_hostile_demos_file_is_refused(tmp_path):
+    """`trainer.dataset` is data: records must index tasks in [0, N) and hold finite numbers."""
+    import numpy as np
+
+    from gensp_jax.errors import ConfigError
+    from gensp_jax.train.bc import DEMOS_FORMAT, DEMOS_VERSION, load_demos
+
+    meta = json.dumps({"format": DEMOS_FORMAT, "version": DEMOS_VERSION, "n_tasks": 2})
+    good = dict(robot=np.zeros(3, np.int32), task=np.array([0, 1, 1], np.int32), record=np.array([0, 0, 1], np.int32),
+                obs=np.zeros((3, 1), np.float32), action=np.zeros((3, 1), np.float32), meta=np.array(meta))
+    for name, change, needle in (("oob", {"task": np.array([0, 1, 7], np.int32)}, "task indices must be in [0, 2)"),
+                                 ("nan", {"obs": np.full((3, 1), np.nan, np.float32)}, "obs are not all finite"),
+                                 ("nometa", {"meta": np.array("[1]")}, "is not a gensp_jax.demos")):
+        path = tmp_path / f"{name}.npz"
+        np.savez(path, **{**good, **change})
+        with pytest.raises(ConfigError, match=re.escape(needle)):
+            load_demos(str(path), 2)
+    np.savez(tmp_path / "good.npz", **good)
+    demos, _ = load_demos(str(tmp_path / "good.npz"), 2)
+    assert demos.mask.tolist() == [[1.0, 0.0], [1.0, 1.0]]
 
 
 def _read_only(path):

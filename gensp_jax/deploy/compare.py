@@ -452,7 +452,7 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
     the training split), write `compare.json` and plots to `out_dir` and each run's
     `deployment.json` into its run directory. Returns (report, {run name: plan})."""
     from gensp_jax.deploy.router import load_router_config
-    from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, write_text
+    from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, write_json
 
     router_cfg = load_router_config(list(deploy_overrides), deploy_config)  # bad input before any work
     confidence = router_cfg.confidence if confidence is None else confidence
@@ -474,10 +474,10 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
             for run, (exp, _) in zip(runs, restored):
                 plans[run.name] = plan_run(ts, run, est, np.asarray(exp.spec.train.descriptor), router_cfg)
             for run in runs:
-                write_text(os.path.join(run.run_dir, "deployment.json"), json.dumps(plans[run.name], indent=1))
+                write_json(os.path.join(run.run_dir, "deployment.json"), plans[run.name])
             report["deployment"] = {name: {"plan": p["plan"], "summary": p["summary"]} for name, p in plans.items()}
     with created_dirs(out_dir):
-        write_text(os.path.join(out_dir, "compare.json"), json.dumps(report, indent=1))
+        write_json(os.path.join(out_dir, "compare.json"), report)
         if plots:
             plot_per_task(os.path.join(out_dir, "per_task.png"), report)
             plot_summary(os.path.join(out_dir, "summary.png"), report)
@@ -487,13 +487,12 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
 def main(argv: list[str] | None = None) -> None:
     """`gensp-compare RUN_DIR... [--out DIR] [--split train|heldout] [--episodes K] [--bootstrap B]
     [--confidence C] [--deploy-config FILE] [deploy.KEY=VALUE ...]`."""
-    import argparse
     import sys
 
-    from gensp_jax.experiment.cli import fail, guarded
+    from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
     from gensp_jax.experiment.config import SPLITS
 
-    parser = argparse.ArgumentParser(prog="gensp-compare", description=main.__doc__)
+    parser = ArgumentParser(prog="gensp-compare", description=main.__doc__)
     parser.add_argument("args", nargs="+", metavar="RUN_DIR | deploy.KEY=VALUE")
     parser.add_argument("--out", default=None, help="output directory (default FIRST_RUN/compare)")
     parser.add_argument("--split", default="train", choices=SPLITS)
@@ -509,6 +508,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, v in (("--episodes", args.episodes), ("--bootstrap", args.bootstrap)):
         if v is not None and v <= 1:
             fail(f"{name}: must be an integer > 1, got {v}")
+    if args.seed < 0:
+        fail(f"--seed: must be an integer >= 0, got {args.seed}")
     if args.confidence is not None and not 0.0 < args.confidence < 1.0:
         fail(f"--confidence: must be in (0, 1), got {args.confidence}")
     report, plans = guarded(run_compare)(run_dirs, args.out, args.split, args.episodes, args.bootstrap,

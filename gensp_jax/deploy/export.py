@@ -369,6 +369,16 @@ def check_flags(tolerance: float, opset: int, platforms: str, formats) -> tuple[
     return tuple(dict.fromkeys(names))
 
 
+def _export(args, formats, out: str) -> tuple[str, dict]:
+    """The checks, then the export, of `main`'s parsed arguments: (the policy's kind, metadata)."""
+    platforms = check_flags(args.tolerance, args.opset, args.platforms, formats)
+    kind = _expected_kind(args.run_dir, args.policy)
+    check_out(out, artifact_names(kind, formats) if kind else [], args.force)
+    policy = TaskPolicy.load(args.run_dir, args.policy)
+    return policy.kind, export_policy(policy, out, formats, args.opset, platforms, args.tolerance, force=args.force,
+                                      source={"run_dir": os.path.abspath(args.run_dir), "policy": args.policy})
+
+
 def main(argv: list[str] | None = None) -> None:
     """`gensp-export RUN_DIR [--format onnx|stablehlo|all] [--policy deployed|generalist|specialists]
     [--out DIR] [--force] [--opset N] [--platforms cpu,cuda] [--tolerance T]`: write
@@ -383,10 +393,10 @@ def main(argv: list[str] | None = None) -> None:
     the metadata JSON last. Exit status: 0 written; 2 bad input, an unusable --out, existing
     files without --force, or a write error (`error: PATH: reason`, temp files removed); 4 an
     exported graph disagrees with the JAX policy beyond --tolerance (nothing written)."""
-    from gensp_jax.experiment.cli import fail
+    from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
 
     lo, hi = opset_range()
-    parser = argparse.ArgumentParser(prog="gensp-export", description=main.__doc__,
+    parser = ArgumentParser(prog="gensp-export", description=main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dir")
     parser.add_argument("--format", default="all", choices=FORMATS + ("all",))
@@ -410,23 +420,13 @@ def main(argv: list[str] | None = None) -> None:
     if args.out is not None and not args.out.strip():
         fail("--out: empty; give a directory (default RUN_DIR/export)")
     out = args.out if args.out is not None else os.path.join(args.run_dir, "export")
-    try:
-        platforms = check_flags(args.tolerance, args.opset, args.platforms, formats)
-        kind = _expected_kind(args.run_dir, args.policy)
-        check_out(out, artifact_names(kind, formats) if kind else [], args.force)
-        policy = TaskPolicy.load(args.run_dir, args.policy)
-        meta = export_policy(policy, out, formats, args.opset, platforms, args.tolerance, force=args.force,
-                             source={"run_dir": os.path.abspath(args.run_dir), "policy": args.policy})
-    except ConfigError as e:
-        fail(str(e))
+    try:  # guarded: bad input, OS errors (disk full...: temp files are gone) and signals, one line
+        kind, meta = guarded(_export)(args, formats, out)
     except ParityError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(EXIT_PARITY)
-    except OSError as e:  # disk full, permissions changed meanwhile...: temp files are gone
-        fail(f"{e.filename}: {e.strerror}" if e.filename and e.strerror else str(e) or type(e).__name__)
+        fail(str(e), EXIT_PARITY)
     for fmt, art in meta["artifacts"].items():
         p = art["parity"]
         err = p.get("max_scaled_error", p.get("mismatches"))
         print(f"{fmt:<9} {os.path.join(out, art['file'])}  parity vs JAX: {err:.2e} "
               f"(batches {p['batch_sizes']}, tolerance {args.tolerance:g})")
-    print(f"metadata  {os.path.join(out, f'policy_{policy.kind}.json')}")
+    print(f"metadata  {os.path.join(out, f'policy_{kind}.json')}")

@@ -123,6 +123,8 @@ def load_router_config(overrides: list[str] = (), path: str | None = None) -> Ro
         values = OmegaConf.to_container(cfg, resolve=True)
     except OmegaConfBaseException as e:
         raise ConfigError("deploy", str(e).splitlines()[0]) from None
+    except RecursionError:
+        raise ConfigError("--deploy-config", f"{path} is nested too deeply to be a router config") from None
     except yaml.YAMLError as e:  # a malformed --deploy-config
         raise ConfigError("--deploy-config", f"{path} is not valid YAML: {str(e).splitlines()[0]}") from None
     return validate_router_config(values)

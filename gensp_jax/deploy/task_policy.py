@@ -290,7 +290,7 @@ def read_deployment(run_dir: str) -> dict:
     try:
         with open(path) as f:
             plan = json.load(f)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, UnicodeDecodeError, RecursionError):
         plan = None
     ok = (isinstance(plan, dict) and isinstance(plan.get("step"), int) and isinstance(plan.get("use_specialist"), list)
           and all(isinstance(u, bool) for u in plan["use_specialist"]))

@@ -202,20 +202,6 @@ class _LeftoverFilter:
         self._installed = False
 
 
-@contextlib.contextmanager
-def _quiet_step_metadata():
-    """orbax logs (through absl) a warning or an error for each listed step whose
-    `_CHECKPOINT_METADATA` is missing or unreadable when it lists the steps; that file holds
-    only timestamps, and `restore` reports a step that does not restore, in one line."""
-    logger = logging.getLogger("absl")
-    level = logger.level
-    logger.setLevel(logging.CRITICAL)
-    try:
-        yield
-    finally:
-        logger.setLevel(level)
-
-
 def _free_path(path: str) -> str:
     """`path`, or `path.1`, `path.2`, ... where it is taken: a quarantine never overwrites."""
     out, i = path, 0
@@ -245,11 +231,19 @@ class Checkpointer:
         ocp = _ocp()
         self.run_dir = os.path.abspath(run_dir)
         self.directory = os.path.join(self.run_dir, "checkpoints")
-        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create)
+        # A writer (create) clears the unfinished `*.orbax-checkpoint-tmp-*` saves a kill left;
+        # a reader leaves the directory as it is.
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create, cleanup_tmp_directories=create)
         handlers = {"state": _state_handler(ocp), "config": ocp.JsonCheckpointHandler(),
                     "integrity": ocp.JsonCheckpointHandler()}
-        with _quiet_step_metadata():
-            self._manager = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
+        # orbax logs through absl a failed write of its background save threads (a full disk) as
+        # multi-line errors before `wait` raises it, and a warning for each listed step without
+        # readable `_CHECKPOINT_METADATA` (it holds only timestamps); the caller reports the one
+        # error that matters in one line, `restore` each unrestorable step in one line.
+        self._quieted = {name: logging.getLogger(name).level for name in ("absl", "asyncio")}
+        for name in self._quieted:
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+        self._manager = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
         self._leftovers = _LeftoverFilter()
 
     def latest_step(self) -> int | None:
@@ -389,8 +383,7 @@ class Checkpointer:
                 f"restored {restored} instead")
         if skipped and quarantine:
             _sync_processes("gensp_checkpoint_quarantine")
-            with _quiet_step_metadata():
-                self._manager.reload()
+            self._manager.reload()
 
     def _quarantine(self, step: int) -> str:
         """Move `step`'s directory to `run_dir/damaged_checkpoints/<step>` (`<step>.1`, ... where
@@ -411,6 +404,10 @@ class Checkpointer:
         self._manager.wait_until_finished()
 
     def close(self) -> None:
-        self._manager.wait_until_finished()
-        self._manager.close()
-        self._leftovers.remove()
+        try:
+            self._manager.wait_until_finished()
+            self._manager.close()
+        finally:
+            self._leftovers.remove()
+            for name, level in self._quieted.items():
+                logging.getLogger(name).setLevel(level)

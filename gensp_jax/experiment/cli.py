@@ -26,8 +26,17 @@ REQUIRED_GROUPS = ("family", "policy", "trainer")
 
 
 def fail(message: str, status: int = EXIT_BAD_INPUT) -> None:
-    print(f"error: {message}", file=sys.stderr)
+    """`error: message` as one line on stderr (line breaks in it, e.g. of a path, escaped), exit."""
+    print("error: " + message.replace("\r", "\\r").replace("\n", "\\n"), file=sys.stderr)
     sys.exit(status)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line and exit 2, like every other bad input
+    (`-h` still prints the whole help)."""
+
+    def error(self, message: str) -> None:
+        fail(f"{self.prog}: {message} (see {self.prog} -h)")
 
 
 def one_line(e: BaseException) -> str | None:
@@ -41,6 +50,8 @@ def one_line(e: BaseException) -> str | None:
         where = f"{e.filename}: " if e.filename else ""
         return f"{where}{e.strerror or e}"
     text = str(e)
+    if "No space left on device" in text:
+        return "disk full: " + text.splitlines()[0][:300]
     if "RESOURCE_EXHAUSTED" in text or isinstance(e, MemoryError):
         first = text.splitlines()[0] if text else type(e).__name__
         return f"out of memory: {first[:300]}"
@@ -157,7 +168,7 @@ def eval_main(argv: list[str] | None = None) -> None:
     restores, evaluated, written to RUN_DIR/report_<split>.json."""
     from gensp_jax.experiment.config import SPLITS
 
-    parser = argparse.ArgumentParser(prog="gensp-eval", description=eval_main.__doc__)
+    parser = ArgumentParser(prog="gensp-eval", description=eval_main.__doc__)
     parser.add_argument("run_dir")
     parser.add_argument("--split", default="train", choices=SPLITS)
     parser.add_argument("--episodes", type=int, default=None, help="episodes per task")

@@ -72,7 +72,7 @@ class RunConfig:
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     episodes: int = bounded(4096, ge=2)  # per task; a standard error needs two
-    seed: int = 1234
+    seed: int = bounded(1234, ge=0, lt=2**63)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,6 +112,8 @@ def _check_type(field: str, value, default):
     a `None` default accepts anything. Returns the value with lists turned into tuples."""
     if default is None:
         return tuple(value) if isinstance(value, list) else value
+    if isinstance(value, int) and not isinstance(value, bool) and not -2**63 <= value < 2**63:
+        raise ConfigError(field, f"must fit in 64 bits, got {value!r}")
     if isinstance(default, bool):
         ok, kind = isinstance(value, bool), "true or false"
     elif isinstance(default, int):
@@ -141,6 +143,8 @@ def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
         if key not in fields:
             raise ConfigError(f"{group}.{key}", f"unknown key; allowed: {', '.join(fields)}")
         untyped = fields[key].type in ("object", "Any")  # e.g. an int or a per-task list
+        if fields[key].type == "str | None" and not (v is None or isinstance(v, str)):
+            raise ConfigError(f"{group}.{key}", f"must be a path or null, got {v!r}")
         kwargs[key] = (tuple(v) if isinstance(v, list) else v) if untyped else _check_type(
             f"{group}.{key}", v, fields[key].default)
         allowed = field_range(fields[key])
@@ -269,8 +273,8 @@ def validate(cfg: Mapping) -> ExperimentConfig:
                           f"{trainer.updates} (every chunk runs the same compiled program)")
     evaluation = _dataclass_from(EvalConfig, "eval", cfg.get("eval", {}), skip=())
     seed = cfg.get("seed", 0)
-    if not _is_int(seed):
-        raise ConfigError("seed", f"must be an integer, got {seed!r}")
+    if not _is_int(seed) or not 0 <= seed < 2**63:
+        raise ConfigError("seed", f"must be an integer in [0, 2**63), got {seed!r}")
     run_dir = cfg.get("run_dir")
     if not isinstance(run_dir, str) or not run_dir:
         raise ConfigError("run_dir", f"must be a directory path, got {run_dir!r}")

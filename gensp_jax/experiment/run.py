@@ -430,8 +430,8 @@ def read_config(run_dir: str) -> dict | None:
     try:
         with open(path) as f:
             config = json.load(f)
-    except (ValueError, UnicodeDecodeError) as e:
-        raise ConfigError("run_dir", f"{path} is not valid JSON ({e}); the run directory is damaged") from None
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:  # RecursionError: nested 10^5 deep
+        raise ConfigError("run_dir", f"{path} is not valid JSON ({str(e)[:100]}); the run directory is damaged") from None
     if not isinstance(config, dict):
         raise ConfigError("run_dir", f"{path} holds no config object")
     return config
@@ -499,24 +499,34 @@ def _initial_state(exp: Experiment, ckpt, config: dict, resuming: bool, programs
 
 
 def _train(exp: Experiment, config: dict, log, t_start: float, plotter) -> dict:
+    # SIGINT / SIGTERM from here on (the compile included) stop after the next chunk, checkpointed.
+    with StopRequested().installed() as stop:
+        return _train_stoppable(exp, config, log, t_start, plotter, stop)
+
+
+def _train_stoppable(exp: Experiment, config: dict, log, t_start: float, plotter, stop) -> dict:
     from gensp_jax.experiment.checkpoint import Checkpointer
 
     cfg, run_dir = exp.cfg, exp.cfg.run_dir
     resuming = check_resumable(run_dir, config)
     layout, primary = exp.layout, sharding.is_primary()
     family = layout.put(exp.train_family)  # replicated on every device of the mesh
+    ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
+    if not resuming and ckpt.all_steps():
+        raise ConfigError("run_dir", f"{run_dir} holds checkpoints but no config.json (a damaged run): put its "
+                          "config.json back or choose another run_dir")
     if exp.demos_meta is not None and primary:
         from gensp_jax.train.bc import save_demos
 
         save_demos(os.path.join(run_dir, "demos.npz"), exp.train_family.data, exp.demos_meta,
                    exp.train_family.embodiment())
-    ckpt = Checkpointer(run_dir, keep=cfg.run.keep_checkpoints)
     t0 = time.perf_counter()
     programs = program_cache(exp)
     state, abstract, step = _initial_state(exp, ckpt, config, resuming, programs, family, log)
     if primary:
+        rows = read_metrics(run_dir, up_to_step=step)
         write_text(os.path.join(run_dir, "config.json"), json.dumps(config, indent=1))
-        write_metrics(run_dir, read_metrics(run_dir, up_to_step=step))
+        write_metrics(run_dir, rows)
     # The run's one training compile.
     chunk_fn = make_chunk(exp.trainer, cfg.run.chunk_updates, finite=member_finite)
     if programs is None:
@@ -526,7 +536,7 @@ def _train(exp: Experiment, config: dict, log, t_start: float, plotter) -> dict:
     compile_s = time.perf_counter() - t0
     # Shapes only (one device, like the evaluation), taken before the loop donates the buffers.
     shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state)
-    with ThreadPoolExecutor(1) as pool, StopRequested().installed() as stop:
+    with ThreadPoolExecutor(1) as pool:
         program = pool.submit(evaluation_program, exp, shapes, "train")  # compiles while training runs
         report = _loop(exp, state, step, chunk, ckpt, config, log, family, plotter, program, stop)
     report["timing"].update(compile_s=compile_s, total_s=time.perf_counter() - t_start,

@@ -17,9 +17,12 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import json
+import math
 import os
 import secrets
 import shutil
+import stat
 import tempfile
 
 from gensp_jax.errors import ConfigError
@@ -154,7 +157,14 @@ class RunLock:
         self._fd = None
 
     def acquire(self) -> "RunLock":
-        fd = os.open(self.path, os.O_RDONLY | os.O_CREAT, 0o644)
+        try:  # never through a link: a planted `.lock -> /etc/nologin` must not create that file
+            fd = os.open(self.path, os.O_RDONLY | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        except OSError as e:
+            raise ConfigError("run_dir", f"{self.path} cannot be the lock file ({e.strerror}); a run directory's "
+                              ".lock is a regular file: remove it") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise ConfigError("run_dir", f"{self.path} is not a regular file; remove it")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -234,6 +244,24 @@ def write_files(directory: str, blobs: dict[str, bytes], overwrite: bool = True)
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def finite_or_null(tree):
+    """`tree` (JSON data) with every NaN or inf replaced by None: for files whose numbers may be
+    undefined (an r^2 of constant data, the dissimilarity of duplicated tasks), written as JSON
+    null rather than as the non-standard `NaN` / `Infinity`."""
+    if isinstance(tree, float):
+        return tree if math.isfinite(tree) else None
+    if isinstance(tree, dict):
+        return {k: finite_or_null(v) for k, v in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return [finite_or_null(v) for v in tree]
+    return tree
+
+
+def write_json(path: str, tree) -> None:
+    """`tree` as strict JSON (`finite_or_null`), atomically."""
+    write_text(path, json.dumps(finite_or_null(tree), indent=1, allow_nan=False))
 
 
 def write_text(path: str, text: str) -> None:

@@ -6,11 +6,10 @@ exit statuses of `cli.guarded`).
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
-from gensp_jax.experiment.cli import check_group_overrides, fail, guarded
+from gensp_jax.experiment.cli import ArgumentParser, check_group_overrides, fail, guarded
 
 
 @guarded
@@ -21,7 +20,7 @@ def sweep_main(argv: list[str] | None = None) -> None:
     `auto` trains points that differ only in traced values (seeds, learning rates, N by
     padding, the data budget by masking) in one compiled program and says so; `sequential`
     runs them one after another. Running the same command again resumes."""
-    parser = argparse.ArgumentParser(prog="gensp-sweep", description=sweep_main.__doc__)
+    parser = ArgumentParser(prog="gensp-sweep", description=sweep_main.__doc__)
     parser.add_argument("overrides", nargs="*")
     parser.add_argument("--dir", default=None, help="sweep directory (default sweeps/<name>)")
     parser.add_argument("--path", default="auto", help="auto | sequential")
@@ -53,7 +52,7 @@ def sweep_report_main(argv: list[str] | None = None) -> None:
     """`gensp-sweep-report SWEEP_DIR [--heldout] [--no-plots]`: rebuild `sweep_report.json` and
     the plots from the finished points in SWEEP_DIR (any path: vmapped, sequential, or
     `gensp-train -m` with a Hydra launcher)."""
-    parser = argparse.ArgumentParser(prog="gensp-sweep-report", description=sweep_report_main.__doc__)
+    parser = ArgumentParser(prog="gensp-sweep-report", description=sweep_report_main.__doc__)
     parser.add_argument("sweep_dir")
     parser.add_argument("--heldout", action="store_true",
                         help="first evaluate the held-out split of points without report_heldout.json")

@@ -34,12 +34,21 @@ import os
 
 import numpy as np
 
+from gensp_jax.errors import ConfigError
+from gensp_jax.experiment.rundir import write_json
+
 POPS = ("generalist", "specialists")
 
 
 def _read(path):
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path) as f:
+            out = json.load(f)
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:
+        raise ConfigError("SWEEP_DIR", f"{path} is not valid JSON ({str(e)[:100]})") from None
+    if not isinstance(out, dict):
+        raise ConfigError("SWEEP_DIR", f"{path} holds no JSON object")
+    return out
 
 
 @functools.lru_cache(maxsize=None)
@@ -321,8 +330,7 @@ def write_study(sweep_dir: str, heldout: bool = False, plots: bool = True, log=p
     if not points:
         raise FileNotFoundError(f"{sweep_dir} holds no finished points (<point>/report.json)")
     study = build_study(points, sweep_dir)
-    with open(os.path.join(sweep_dir, "sweep_report.json"), "w") as f:
-        json.dump(study, f, indent=1)
+    write_json(os.path.join(sweep_dir, "sweep_report.json"), study)  # an r^2 of constant data: null
     if plots:
         from gensp_jax.experiment import sweep_plots
 

@@ -18,6 +18,7 @@ FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit,
 PARAMETER_RANGES = {
     "lam": Range(gt=0), "r": Range(gt=0), "q": Range(gt=0), "noise_std": Range(ge=0), "x0_std": Range(ge=0),
     "dt": Range(gt=0), "frame_skip": Range(ge=1), "n_heldout": Range(ge=1), "n_arms": Range(ge=1),
+    "seed": Range(ge=0, lt=2**63),
 }
 # Keywords holding explicit task lists: when given, at least one entry.
 TASK_LISTS = ("a_values", "heldout_a", "heldout_index", "tasks", "heldout_tasks", "reward_tables")

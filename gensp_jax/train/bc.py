@@ -55,7 +55,7 @@ class BCConfig:
     init_log_std: float = bounded(-1.0, ge=-20, le=5)
     demos_per_task: object = 64       # an int, or a list of N ints (data-limited tasks)
     demos_total: int = bounded(0, ge=0)  # > 0: n demos split evenly, n/N per task (overrides demos_per_task)
-    data_seed: int = 0
+    data_seed: int = bounded(0, ge=0, lt=2**63)
     dataset: object = None            # a demos .npz to load instead of generating
     expert_run: object = None         # a finished run dir: its trained specialists are the expert
     max_consecutive_nonfinite: int = bounded(10, ge=0)
@@ -68,7 +68,7 @@ class BCRLConfig(PPOConfig):
 
     demos_per_task: object = 64
     demos_total: int = bounded(0, ge=0)
-    data_seed: int = 0
+    data_seed: int = bounded(0, ge=0, lt=2**63)
     dataset: object = None
     expert_run: object = None
     bc_batch_size: int = bounded(1024, ge=1)
@@ -148,6 +148,21 @@ def save_demos(path: str, demos: Demos, meta: dict, robot=None) -> None:
              action=np.asarray(demos.action)[mask], meta=np.array(json.dumps(meta)))
 
 
+def check_records(path: str, meta: dict, task, record, obs, action) -> None:
+    """A loaded dataset's records are what `save_demos` writes: one task index in [0, N) and a
+    record index >= 0 per record, finite observations and actions, one of each per record."""
+    n = meta.get("n_tasks")
+    ok = (isinstance(n, int) and n >= 1 and task.ndim == record.ndim == 1 and len(task) == len(record) == len(obs)
+          == len(action) > 0 and np.issubdtype(task.dtype, np.integer) and np.issubdtype(record.dtype, np.integer))
+    if not ok:
+        raise ConfigError("trainer.dataset", f"{path}: its records are not one task, record, obs and action each")
+    if task.min() < 0 or task.max() >= n or record.min() < 0:
+        raise ConfigError("trainer.dataset", f"{path}: task indices must be in [0, {n}) and record indices >= 0")
+    for name, x in (("obs", obs), ("action", action)):
+        if not np.issubdtype(x.dtype, np.number) or not np.all(np.isfinite(x)):
+            raise ConfigError("trainer.dataset", f"{path}: its {name} are not all finite numbers")
+
+
 def load_demos(path: str, n_tasks: int | None = None) -> tuple[Demos, dict]:
     """Inverse of `save_demos` (checks format and version; `n_tasks` must match if given). The
     file is data: no pickled object in it is ever loaded (`np.load`'s default)."""
@@ -159,8 +174,9 @@ def load_demos(path: str, n_tasks: int | None = None) -> tuple[Demos, dict]:
             task, record, obs, action = f["task"], f["record"], f["obs"], f["action"]
     except ConfigError:
         raise
-    except (OSError, ValueError, KeyError) as e:  # missing, not an .npz, a pickled array, a key short
+    except (OSError, ValueError, KeyError, RecursionError) as e:  # missing, not an .npz, pickled, a key short
         raise ConfigError("trainer.dataset", f"{path} cannot be read as a {DEMOS_FORMAT} file ({e})") from None
+    check_records(path, meta, task, record, obs, action)
     N = meta["n_tasks"]
     if n_tasks is not None and n_tasks != N:
         raise ConfigError("trainer.dataset", f"{path} holds {N} tasks, the family has {n_tasks}")
