@@ -462,3 +462,14 @@ def test_a_report_with_nan_is_never_written(tmp_path):
         write_report(str(tmp_path), "report.json", {"populations": {"generalist": {"mean": float("nan")}},
                                                      "timing": {"train_s": float("inf")}})
     assert os.listdir(tmp_path) == []
+
+
+def test_memory_bound_of_every_shipped_family():
+    """The size check traces one lane's state of every family (for several embodiments, each
+    member's): positive, and no family's env is left unchecked."""
+    from gensp_jax.experiment.memory import lane_state_bytes
+    from gensp_jax.tasks import FAMILIES
+
+    for name in ("scalar_linear", "joint2", "bandit", "reacher_multi"):
+        spec = FAMILIES[name](n_tasks=4)
+        assert lane_state_bytes(spec.env, spec.train) > 0, name

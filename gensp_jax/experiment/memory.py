@@ -44,10 +44,12 @@ def tree_bytes(tree) -> int:
 
 
 def lane_state_bytes(env, family) -> int:
-    """Bytes of one lane's env state (traced abstractly from `env.reset` on the first task)."""
+    """Bytes of one lane's env state (traced abstractly from `env.reset` on the first task's
+    shapes; for several embodiments, the largest member's)."""
     task = jax.tree.map(lambda p: jax.ShapeDtypeStruct(np.shape(p)[1:], np.asarray(p).dtype), family.params)
     key = jax.eval_shape(jax.random.PRNGKey, 0)  # abstract all the way: nothing is compiled
-    return tree_bytes(jax.eval_shape(env.reset, key, task))
+    members = getattr(env, "members", None) or (env,)  # several embodiments: the largest lane's state
+    return max(tree_bytes(jax.eval_shape(m.reset, key, task)) for m in members)
 
 
 def step_bytes(env, widths) -> int:
