@@ -33,7 +33,7 @@ def build_policy(width: int, n_tasks: int, seed: int):
     from gensp_jax.deploy import TaskPolicy
     from gensp_jax.experiment import cli
     from gensp_jax.experiment.config import validate
-    from gensp_jax.experiment.run import build
+    from gensp_jax.experiment.build import build
 
     overrides = [f"family.n_tasks={n_tasks}", f"policy.encoder=[{width}]", f"policy.head_hidden=[{width}]",
                  "policy.context=task_id", "policy.head=multihead", "run_dir=/tmp/unused"]

@@ -1,7 +1,7 @@
 """The learning half of one population PPO update, under optimizer and loop variants.
 
 `profile_ppo.py`'s `learn together` row: both populations' epochs x minibatches steps
-(`ppo.learn_together`) on one recorded joint rollout of `bench_mjx.py`'s PPO setting (a
+(`population.learn_together`) on one recorded joint rollout of `bench_mjx.py`'s PPO setting (a
 brax-adapter family, N tasks, `--lanes` lanes: half to the generalist, half split over the N
 specialists). On a GPU these steps are small kernels, so their count and any host round-trip
 set the time. Each variant is one jitted program, the median of `--repeats` calls:
@@ -11,8 +11,6 @@ set the time. Each variant is one jitted program, the median of `--repeats` call
            each step is the generalist's, then the specialists' (vmapped)
   loop     the library's optimizer (`base.make_optimizer`: the same rule as a `jnp.where` per
            leaf, `base.skip_nonfinite`), steps as in cond
-  stacked  loop's optimizer, each step one batch of both populations (`ppo.Stacked`: the
-           generalist's minibatch in N shards beside the N specialists'; `make_ppo(stack=True)`)
   flat     loop, with clip + Adam on the parameters flattened into one vector (`optax.flatten`)
 
 each with the minibatch scan unrolled by every factor in `--unrolls`. All variants start from
@@ -26,6 +24,7 @@ the same parameters and rollout; the table gives the largest parameter differenc
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import time
@@ -36,17 +35,18 @@ import optax
 
 from bench_mjx import POLICY, ppo_config
 from gensp_jax import make_population
+from gensp_jax.population import collect_together, learn_together
 from gensp_jax.train.base import skip_nonfinite
-from gensp_jax.train.ppo import collect_together, learn_together, make_ppo, split_keys
+from gensp_jax.train.ppo import make_ppo, split_keys
 from profile_ppo import kernel_table, median_time, setting_arguments, setting_family
 
-VARIANTS = ("cond", "loop", "stacked", "flat")
+VARIANTS = ("cond", "loop", "flat")
 
 
 def optimizer(variant: str, cfg) -> optax.GradientTransformation | None:
     """The variant's optimizer: None (`base.make_optimizer`'s, the setting's clip + constant-rate
     Adam), or that chain under another non-finite skip (cond) or flattened (flat)."""
-    if variant in ("loop", "stacked"):
+    if variant == "loop":
         return None
     inner = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
     if variant == "cond":
@@ -55,12 +55,11 @@ def optimizer(variant: str, cfg) -> optax.GradientTransformation | None:
 
 
 def trainers(spec, lanes: int, n: int, cfg, variant: str):
-    """The generalist's and one specialist's PPO trainers on the variant's optimizer, the
-    populations' steps stacked in one batch (stacked) or not."""
+    """The generalist's and one specialist's PPO trainers on the variant's optimizer."""
     per_task = lanes // (2 * n)
-    opt, stack = optimizer(variant, cfg), variant == "stacked"
-    return (make_ppo(cfg, spec.env, POLICY, n, n * per_task, optimizer=opt, stack=stack),
-            make_ppo(cfg, spec.env, POLICY, n, per_task, specialist=True, optimizer=opt, stack=stack))
+    opt = optimizer(variant, cfg)
+    return (make_ppo(cfg, spec.env, POLICY, n, n * per_task, optimizer=opt),
+            make_ppo(cfg, spec.env, POLICY, n, per_task, specialist=True, optimizer=opt))
 
 
 def initial_state(gen, one, family):
@@ -80,7 +79,7 @@ def joint_rollout(gen, one, state, family):
 def learn_program(gen, one, unroll: int):
     """`learn_together` of the two trainers' learning, the minibatch scan unrolled by `unroll`:
     fn(generalist, specialists, family, collected_gen, collected_spec) -> (both params, metrics)."""
-    learn_g, learn_s = gen.parts.learning._replace(unroll=unroll), one.parts.learning._replace(unroll=unroll)
+    learn_g, learn_s = (dataclasses.replace(t.parts.learning, unroll=unroll) for t in (gen, one))
 
     def learn(g, s, f, cg, cs):
         (g, mg), (s, ms) = learn_together(learn_g, learn_s, g, s, f, cg, cs, split_keys(g), jax.vmap(split_keys)(s))

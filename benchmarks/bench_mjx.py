@@ -122,7 +122,7 @@ def ours(args, spec) -> dict:
     env, fam, n = spec.env, spec.train, spec.train.n_tasks
     per_task = args.ppo_lanes // (2 * n)  # half the lanes to the generalist, half to the specialists
     cfg = ppo_config(args.epochs, ours_minibatches(args), args.ppo_updates * 1000, ours_unroll(args))
-    pop = make_population(make_ppo(cfg, env, POLICY, n, n * per_task, stack=args.ours_stack == "on"),
+    pop = make_population(make_ppo(cfg, env, POLICY, n, n * per_task),
                           make_ppo(cfg, env, POLICY, n, per_task, specialist=True))
     state = jax.jit(pop.init)(jax.random.PRNGKey(args.seed), fam)
     t0 = time.perf_counter()
@@ -142,7 +142,7 @@ def ours(args, spec) -> dict:
                 break
     t = statistics.median(times[1:] or times)
     steps = next((s for s, _, r in curve if r >= args.threshold), None)
-    return {"trainer": "ours (gen + spec)", "lanes": 2 * n * per_task, "n_tasks": n, "stack": args.ours_stack, "compile_s": compile_s,
+    return {"trainer": "ours (gen + spec)", "lanes": 2 * n * per_task, "n_tasks": n, "compile_s": compile_s,
             "unroll_length": cfg.unroll_length, "minibatches": cfg.minibatches,
             "env_steps_per_s": steps_per_call / t, "time_to_threshold_s": reached, "steps_to_threshold": steps,
             "curve": curve}
@@ -223,8 +223,6 @@ def main():
     p.add_argument("--ours-unroll", type=int, default=None,
                    help="ours' steps per lane per update (default: --unroll; 0: whole episodes)")
     p.add_argument("--unroll", type=int, default=20, help="brax's unroll_length")
-    p.add_argument("--ours-stack", choices=("on", "off"), default="off",
-                   help="ours' minibatch steps of both populations as one batch (make_ppo's stack)")
     p.add_argument("--threshold", type=float, default=150.0)
     p.add_argument("--seed", type=int, default=0, help="the PRNG seed of ours' and brax's training")
     p.add_argument("--time-budget", type=float, default=90.0, help="seconds of our training for the threshold")

@@ -65,7 +65,7 @@ def bench(overrides: list[str], updates: int, repeats: int) -> dict:
     from gensp_jax import make_chunk
     from gensp_jax.experiment import cli
     from gensp_jax.experiment.config import lane_steps, validate
-    from gensp_jax.experiment.run import build
+    from gensp_jax.experiment.build import build
 
     base = [f"run.chunk_updates={updates}", f"trainer.updates={updates * (repeats + 1)}", "run_dir=unused",
             "run.compilation_cache=null"]

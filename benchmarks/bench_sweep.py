@@ -47,7 +47,7 @@ def run_path(path: str, overrides: list[str], root: str) -> dict:
             regrets[name] = {p: r["populations"][p]["regret"] for p in ("generalist", "specialists")}
     return {"path": path, "plan": summary["path"], "programs": len(summary["groups"]),
             "points": summary["n_points"], "wall_s": wall, "regrets": regrets,
-            "phases": [x.strip() for x in lines if x.strip().startswith("group") and " points in " in x]}
+            "phases": [x.strip() for x in lines if x.strip().startswith("group") and " point(s) in " in x]}
 
 
 def main():

@@ -65,7 +65,7 @@ def body_ops(lines: list[str], depth: int) -> tuple[collections.Counter, collect
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    setting_arguments(p, minibatches=8, unroll_length=20)  # RESULTS' setting: segments of 20, 8 minibatches
+    setting_arguments(p, minibatches=8, unroll_length=20)  # docs/results.md's setting: segments of 20, 8 minibatches
     p.add_argument("--rows", default="pop rollout:20",
                    help="comma list of ROW:TRIP, a profile_ppo.py row and the trip count of its loops to report")
     p.add_argument("--depth", type=int, default=6, help="levels of the jax op name to group by")

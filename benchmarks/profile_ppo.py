@@ -18,12 +18,12 @@ N=4 and 64 lanes, `pop rollout` compiled to 40 dot and custom-call ops instead o
   gen 1 step  the same with epochs = minibatches = 1: its rollout plus one gradient step
   spec        one PPO update of the N vmapped specialists (lanes / 2N each)
   population  one update of both, as `bench_mjx.py` times it
-  pop rollout the rollout of that update alone (`ppo.collect_together`: both populations'
+  pop rollout the rollout of that update alone (`population.collect_together`: both populations'
               policies, one env step over all lanes per time step); population - pop rollout
               is the learning
   learn together / learn apart
               that update's learning alone, from one recorded joint rollout: both
-              populations' minibatch steps in one loop (`ppo.learn_together`, what the
+              populations' minibatch steps in one loop (`population.learn_together`, what the
               population update runs), or the generalist's `learn` then the specialists'
               (timed last, after any trained rows)
   replay      the env alone on the states our policy visits: one whole episode of every lane
@@ -60,9 +60,10 @@ import numpy as np
 
 from bench_mjx import POLICY, ppo_config, solver_kwargs  # the same network and PPO settings as bench_mjx
 from gensp_jax import make_chunk, make_population, vmap_trainer
+from gensp_jax.population import collect_together, learn_together
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks import FAMILIES
-from gensp_jax.train.ppo import Collector, collect_together, learn_together, make_networks, make_ppo, split_keys
+from gensp_jax.train.ppo import Collector, make_networks, make_ppo, split_keys
 from gensp_jax.train.rollout import lane_groups
 
 
@@ -280,7 +281,7 @@ def setting_family(args):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    setting_arguments(p, minibatches=80, unroll_length=0)  # bench_mjx's defaults for ours (RESULTS' tables: 8, 20)
+    setting_arguments(p, minibatches=80, unroll_length=0)  # bench_mjx's defaults for ours (docs/results.md's tables: 8, 20)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--only", default="", help="comma list of rows to run (default: all)")
     p.add_argument("--train-to", type=float, default=0.0,

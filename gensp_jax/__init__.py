@@ -17,8 +17,9 @@ Public API (shapes in each docstring):
   episodes` mesh, state shardings, `jit_init` / `jit_chunk`), `LaneSharding`.
 - errors (`gensp_jax.errors`): `ConfigError(field, message)` for bad input, `NonFiniteState`
   for a train state or evaluation gone NaN.
-- sweeps in one program (`sweep_vmap`): `pad_family`, `flatten_demos`, `FlatDemos`,
-  `SweepValues`, `make_flat_bc`, `make_sweep_chunk`, `unit_returns`, `EvalUnits`.
+- sweeps in one program (`sweep_vmap`): `pad_family`, `SweepValues`, `make_sweep_chunk`;
+  behavior cloning of both populations on flat records: `make_flat_bc`, `flatten_demos`,
+  `FlatDemos`.
 """
 
 from gensp_jax.deploy import Context, RouterConfig, TaskPolicy, export_policy, route
@@ -26,14 +27,14 @@ from gensp_jax.errors import ConfigError, NonFiniteState
 from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
 from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
 from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
-from gensp_jax.population import PopulationState, make_chunk, make_population, vmap_trainer
+from gensp_jax.population import PopulationState, make_chunk, make_flat_bc, make_population, vmap_trainer
 from gensp_jax.sharding import LaneSharding, Layout, MeshConfig, make_layout
 from gensp_jax.tasks import FAMILIES, FamilySpec, LinearGaussianEnv, LinearParams, TaskFamily, joint2, scalar_linear
 from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv
 from gensp_jax.train.base import Trainer, TrainState, make_optimizer, skip_nonfinite
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
-from gensp_jax.sweep_vmap import (EvalUnits, FlatDemos, SweepValues, flatten_demos, make_flat_bc, make_sweep_chunk,
-                                  pad_family, unit_returns)
+from gensp_jax.sweep_vmap import SweepValues, make_sweep_chunk, pad_family
+from gensp_jax.train.bc import FlatDemos, flatten_demos
 
 __all__ = [
     "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2", "EmbodimentEnv", "PaddedEnv",
@@ -43,6 +44,6 @@ __all__ = [
     "per_task_estimates", "summarize", "task_returns", "Context", "RouterConfig", "TaskPolicy",
     "export_policy", "route",
     "LaneSharding", "Layout", "MeshConfig", "make_layout",
-    "EvalUnits", "FlatDemos", "SweepValues", "flatten_demos", "make_flat_bc", "make_sweep_chunk",
-    "pad_family", "unit_returns", "ConfigError", "NonFiniteState",
+    "FlatDemos", "SweepValues", "flatten_demos", "make_flat_bc", "make_sweep_chunk",
+    "pad_family", "ConfigError", "NonFiniteState",
 ]

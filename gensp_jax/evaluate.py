@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gensp_jax.errors import ConfigError
-from gensp_jax.oracles import lqr
+from gensp_jax.oracles import is_linear, lqr
 from gensp_jax.tasks.base import Env, TaskFamily
 from gensp_jax.tasks.embodiment import vmap_over_tasks
 from gensp_jax.train.rollout import episode_return
@@ -130,14 +130,30 @@ def embodiment_summaries(names, bounds, weights, oracle_J, J_gen, J_spec) -> lis
     return out
 
 
+def oracle_kind(spec) -> str:
+    """The family's oracle, decided here only: `lqr` (linear-Gaussian: exact Riccati values and
+    a paired optimal policy), `exact` (the env's closed-form `optimal_return`), or
+    `best_specialist` (no closed form: the trained specialists are the reference)."""
+    if is_linear(spec):
+        return "lqr"
+    return "exact" if spec.env.optimal_return is not None else "best_specialist"
+
+
+def oracle_values(spec, family: TaskFamily, J_lqr=None):
+    """(oracle kind, exact J* `[N]` of `family` or None): the Riccati values `J_lqr` the
+    evaluation program computed (`lqr`), the env's closed form (`exact`), none (`best_specialist`)."""
+    kind = oracle_kind(spec)
+    if kind == "lqr":
+        return kind, J_lqr
+    return kind, (jax.vmap(spec.env.optimal_return)(family.params) if kind == "exact" else None)
+
+
 def oracle_expert(spec, family: TaskFamily):
     """(policy_fn, per-task params, name) of the exact expert of a family, for demonstrations:
     the Riccati-optimal policy of linear families, the env's `optimal_action` (bandits)."""
-    from gensp_jax.oracles import is_linear
-
-    if is_linear(spec):
+    if oracle_kind(spec) == "lqr":
         return riccati_policy_fn, riccati_gains(spec.env, family), "riccati"
-    if hasattr(spec.env, "optimal_action"):
+    if spec.env.optimal_action is not None:
         best = jax.vmap(spec.env.optimal_action)(family.params)
         return (lambda a, obs, tid, desc, t: a), best, "optimal_action"
     raise ConfigError("trainer.expert_run", f"{spec.name} has no exact expert; name a finished run whose "

@@ -171,12 +171,12 @@ class _CountingEnv:
 @pytest.mark.parametrize("unroll_length", [0, 3])
 def test_ppo_population_steps_both_populations_in_one_env_call(unroll_length):
     """The generalist's and the specialists' lanes are played in one rollout, one env.step per
-    time step for both (`collect_together`), and their minibatch steps run in one loop
-    (`learn_together`; with `stack=True` as one stacked batch, see the next test); the result is
-    the two separate updates': the generalist bitwise, the vmapped specialists to float32
-    reassociation (~1e-7 relative measured: XLA batches their policy and env arithmetic
-    differently). With segments of episodes, over an episode's two segments and the next one's
-    first (restart included), each population's restart behind its own `cond`."""
+    time step for both (`population.collect_together`), and their minibatch steps run in one loop
+    (`population.learn_together`); the result is the two separate updates': the generalist
+    bitwise, the vmapped specialists to float32 reassociation (~1e-7 relative measured: XLA
+    batches their policy and env arithmetic differently). With segments of episodes, over an
+    episode's two segments and the next one's first (restart included), each population's
+    restart behind its own `cond`."""
     spec = scalar_linear(n_tasks=3, horizon=6)
     env = _CountingEnv(spec.env)
     cfg = PPOConfig(updates=3, epochs=2, minibatches=2, unroll_length=unroll_length)
@@ -272,42 +272,6 @@ def test_ppo_population_rollout_keeps_all_lanes_env_states_one_batch():
         state = pop.init(jax.random.PRNGKey(0), spec.train)
         counts.append(_count_in_loop(pop.update, (state, spec.train), cfg.unroll_length, ("concatenate", "slice")))
     assert counts[0] == counts[1]
-
-
-def test_stacked_minibatch_steps_are_both_populations_steps():
-    """`learn_together` with both populations as one batch per minibatch step (`ppo.Stacked`:
-    the generalist's minibatch in N shards beside the N specialists', their params padded into
-    the generalist's) gives both populations' own steps (`stack=False`) to float32
-    reassociation, loss statistics included, and each step holds the matrix products of one
-    population's step: the generalist's alone, vmapped. A multihead policy with an embedded task
-    id, a head penalty (counted once for the generalist's N shards) and the linear skip; the
-    population test above covers the descriptor context."""
-    from gensp_jax.train.ppo import collect_together, learn_together, split_keys
-
-    spec = scalar_linear(n_tasks=3, horizon=6)
-    cfg = PPOConfig(updates=3, epochs=2, minibatches=2)
-    pol = PolicyConfig(context="task_id", head="multihead", head_hidden=(8,), head_penalty=0.1, linear_skip=True)
-    gen, one = make_ppo(cfg, spec.env, pol, 3, 12), make_ppo(cfg, spec.env, pol, 3, 4, specialist=True)
-    fam = spec.train
-    state = make_population(gen, one).init(jax.random.PRNGKey(0), fam)
-    g, s = state.generalist, state.specialists
-    collected = jax.jit(lambda g, s, f: collect_together(gen.parts.collector, one.parts.collector, g, s, f,
-                                                         split_keys(g)[1], jax.vmap(split_keys)(s)[:, 1]))(g, s, fam)
-
-    def learn(stack: bool):
-        lg, ls = gen.parts.learning, one.parts.learning
-        lg, ls = lg._replace(stack=stack), ls._replace(stack=stack)
-        return lambda g, s, f, cg, cs: learn_together(lg, ls, g, s, f, cg, cs, split_keys(g), jax.vmap(split_keys)(s))
-
-    assert gen.parts.learning.stack_key == one.parts.learning.stack_key is not None
-    args = (g, s, fam, *collected)
-    stacked, apart = jax.jit(learn(True))(*args), jax.jit(learn(False))(*args)
-    # Measured: 1.2e-7 largest absolute difference (one float32 ulp at 1), 4e-6 relative on small entries.
-    jax.tree.map(lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6), stacked, apart)
-    assert stacked[1][0].params["actor"]["params"].keys() == s.params["actor"]["params"].keys()  # cropped back
-    dots = lambda fn, args: _count_in_loop(fn, args, cfg.minibatches)
-    alone = dots(gen.parts.learning.learn, (g, fam, collected[0], split_keys(g)))
-    assert dots(learn(True), args) == alone < dots(learn(False), args)
 
 
 @pytest.mark.parametrize("unroll_length", [0, 3])

@@ -17,7 +17,9 @@ import pytest
 from gensp_jax.evaluate import task_returns
 from gensp_jax.policies.networks import PolicyConfig
 from gensp_jax.population import make_chunk, make_population
-from gensp_jax.tasks.base import make_family
+from gensp_jax.tasks import FAMILIES
+from gensp_jax.tasks.base import Env, make_family
+from gensp_jax.tasks.mjx.brax_adapter import BraxTaskEnv
 from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv, embodiment_groups
 from gensp_jax.tasks.linear import LinearGaussianEnv, LinearParams
 from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
@@ -91,6 +93,33 @@ def test_padded_env_embeds_and_ignores_padded_actions(setup):
         env.step(None, task, x, jnp.zeros(2))
     with pytest.raises(ValueError, match="obs_index"):
         PaddedEnv(FirstDims(2), obs_dim=2, act_dim=2, obs_index=(0, 0))
+
+
+def test_every_env_declares_its_capabilities():
+    """Env capabilities are declared on the `Env` protocol, never probed: every family's env
+    (the brax adapter's by its class: building one imports brax) is an `Env` and says whether its
+    actions are discrete, whether it is a family of several embodiments and whether it has a
+    closed-form optimum; only the bandit has discrete actions and an optimum, only the
+    several-embodiment reacher members."""
+    assert Env in BraxTaskEnv.__mro__
+    assert (BraxTaskEnv.n_actions, BraxTaskEnv.members, BraxTaskEnv.optimal_return, BraxTaskEnv.optimal_action) == \
+        (None,) * 4
+    for name, build in FAMILIES.items():
+        if name in ("hopper", "inverted_pendulum"):
+            continue
+        spec = build()
+        env, task = spec.env, spec.train[0]
+        assert Env in type(env).__mro__, name
+        if name == "bandit":
+            assert env.n_actions == 2 and env.members is None
+            assert float(env.optimal_return(task)) == 1.0 and int(env.optimal_action(task)) == 0
+            continue
+        assert (env.n_actions, env.optimal_return, env.optimal_action) == (None,) * 3, name
+        if name == "reacher_multi":
+            assert [type(m) for m in env.members] == [PaddedEnv] * 2
+            assert all(m.members is None and m.n_actions is None for m in env.members)
+        else:
+            assert env.members is None, name
 
 
 def test_groups_and_lane_layout(setup):

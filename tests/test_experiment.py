@@ -20,7 +20,9 @@ import pytest
 
 from gensp_jax.experiment import cli
 from gensp_jax.experiment.config import ConfigError, validate
-from gensp_jax.experiment.run import build, count_compiles, evaluate_run, train
+from gensp_jax.experiment.build import build
+from gensp_jax.experiment.loop import count_compiles
+from gensp_jax.experiment.run import evaluate_run, train
 
 TINY_NO_HORIZON = ["trainer.updates=4", "run.chunk_updates=2", "run.checkpoint_every_chunks=1",
         "eval.episodes=16", "run.progress=false", "run.plots=false", "budget.episodes_per_task=4"]
@@ -169,7 +171,7 @@ def test_bc_from_trained_specialists(finished_run, tmp_path, cache_dir):
     own tasks, so every recorded action is that specialist's deterministic action on its obs."""
     import numpy as np
 
-    from gensp_jax.experiment.run import restore_run
+    from gensp_jax.experiment.build import restore_run
     from gensp_jax.train.bc import load_demos
 
     expert_dir, _ = finished_run
@@ -207,7 +209,7 @@ def test_config_groups_cover_all_files():
 @pytest.mark.parametrize("name", cli.config_groups()["experiment"])
 def test_every_experiment_config_validates(name, tmp_path):
     """Every experiment file composes into a valid config (the physics ones train in the slow
-    tests and RESULTS.md; the linear ones also run in test_every_config_runs)."""
+    tests and docs/results.md; the linear ones also run in test_every_config_runs)."""
     exp_cfg, config = compose([f"experiment={name}"], str(tmp_path / "run"), str(tmp_path / "cache"))
     assert exp_cfg.name == name == config["name"]
 

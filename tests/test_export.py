@@ -36,7 +36,7 @@ from gensp_jax.deploy import export as ex
 from gensp_jax.deploy.task_policy import Context, TaskPolicy
 from gensp_jax.experiment import cli, rundir
 from gensp_jax.experiment.config import validate
-from gensp_jax.experiment.run import build
+from gensp_jax.experiment.build import build
 from gensp_jax.policies.networks import CONTEXTS, HEADS
 
 LAYERS = {

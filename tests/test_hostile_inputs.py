@@ -23,7 +23,7 @@ import time
 import pytest
 
 from gensp_jax.experiment import cli
-from gensp_jax.experiment.run import count_compiles
+from gensp_jax.experiment.loop import count_compiles
 
 BIN = os.path.dirname(sys.executable)  # the console scripts sit beside the interpreter
 TINY = ["family.horizon=6", "trainer.updates=4", "run.chunk_updates=2", "run.checkpoint_every_chunks=1",
@@ -407,9 +407,9 @@ def test_damaged_newest_checkpoint_falls_back(lab, tmp_path, caches):
 
 
 def test_sigint_during_the_final_evaluation(tmp_path, caches, capsys, monkeypatch):
-    from gensp_jax.experiment import run as run_mod
+    from gensp_jax.experiment import evaluation
 
-    real = run_mod.evaluate_populations
+    real = evaluation.evaluate_populations
 
     def interrupted(*args, **kwargs):
         os.kill(os.getpid(), signal.SIGINT)
@@ -417,13 +417,13 @@ def test_sigint_during_the_final_evaluation(tmp_path, caches, capsys, monkeypatc
 
     run_dir = tmp_path / "run"
     monkeypatch.setattr(sys, "argv", ["gensp-train", *TINY, *caches, f"run_dir={run_dir}"])
-    monkeypatch.setattr(run_mod, "evaluate_populations", interrupted)
+    monkeypatch.setattr(evaluation, "evaluate_populations", interrupted)
     with pytest.raises(SystemExit) as exit_info:
         cli.train_main()
     assert exit_info.value.code == 128 + signal.SIGINT
     assert "during the final evaluation" in capsys.readouterr().out
     assert not (run_dir / "report.json").exists() and (run_dir / "checkpoints" / "4").exists()
-    monkeypatch.setattr(run_mod, "evaluate_populations", real)
+    monkeypatch.setattr(evaluation, "evaluate_populations", real)
     cli.train_main()
     assert json.load(open(run_dir / "report.json"))["step"] == 4
 
@@ -456,7 +456,7 @@ def test_divergence_is_caught_at_its_chunk(tmp_path, capsys, monkeypatch):
 
 def test_a_report_with_nan_is_never_written(tmp_path):
     from gensp_jax.errors import NonFiniteState
-    from gensp_jax.experiment.run import write_report
+    from gensp_jax.experiment.evaluation import write_report
 
     with pytest.raises(NonFiniteState, match="populations.generalist.mean"):
         write_report(str(tmp_path), "report.json", {"populations": {"generalist": {"mean": float("nan")}},

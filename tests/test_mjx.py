@@ -198,7 +198,7 @@ def test_gradients_through_mjx_match_finite_differences():
 def test_bad_physics_config_is_one_line():
     base = {"family": {"name": "pendulum", "mass": [2.0, 1.0]}, "policy": {}, "trainer": {"name": "ppo"},
             "budget": {"mode": "matched_per_task", "episodes_per_task": 2}, "run_dir": "/tmp/x"}
-    from gensp_jax.experiment.run import build
+    from gensp_jax.experiment.build import build
 
     with pytest.raises(ConfigError, match="family.mass"):
         build(validate(base))

@@ -5,11 +5,10 @@ import functools
 import itertools
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gensp_jax.policies.networks import CONTEXTS, HEADS, PolicyConfig, PolicyNet, crop_to, head_penalty, pad_into
+from gensp_jax.policies.networks import CONTEXTS, HEADS, PolicyConfig, PolicyNet, head_penalty
 
 OBS, DESC, ACT, N_TASKS = 3, 2, 2, 3
 BATCH = 4  # every test uses this batch, so each net compiles for two input shapes only
@@ -64,6 +63,15 @@ COMBOS = list(itertools.product(CONTEXTS, HEADS))
 def test_all_combinations_listed():
     assert set(CONTEXTS) == {"none", "task_id", "one_hot", "descriptor"}
     assert set(HEADS) == {"concat", "multihead", "film"}
+
+
+def test_which_parameter_shapes_depend_on_n():
+    """`shapes_depend_on_n` (what lets a sweep pad N) says exactly which nets' shapes change with N."""
+    shapes = lambda net: [x.shape for x in jax.tree.leaves(jax.eval_shape(
+        net.init, jax.random.PRNGKey(0), np.zeros(OBS, np.float32), np.zeros((), np.int32), np.zeros(DESC, np.float32)))]
+    for context, head in COMBOS:
+        cfg = PolicyConfig(encoder=(6,), context=context, context_dim=4, context_hidden=(5,), head=head, head_hidden=(7,))
+        assert (shapes(cfg.build(ACT, 2)) != shapes(cfg.build(ACT, 3))) == cfg.shapes_depend_on_n(), (context, head)
 
 
 @pytest.mark.parametrize("context,head", COMBOS)
@@ -169,27 +177,6 @@ def test_specialist_build_ignores_task_id_and_descriptor(context, head):
     # used for any id (a multihead specialist relies on JAX clamping the out-of-range gather).
     ids = np.arange(BATCH, dtype=np.int32)
     np.testing.assert_array_equal(_apply(net, params, obs, ids, desc + 5.0), base)
-
-
-@pytest.mark.parametrize("context, head", COMBOS)
-def test_specialist_embeds_in_the_generalist_exactly_where_claimed(context, head):
-    """A specialist's params zero-padded into the generalist's (`pad_into`) give the generalist's
-    net the specialist's outputs on task id 0 and zero gradients on every padded entry (so an
-    optimizer step keeps them 0) exactly where `embeds_specialist` says so; `crop_to` undoes it."""
-    cfg = PolicyConfig(encoder=(6,), context=context, context_dim=4, context_hidden=(5,), head=head,
-                       head_hidden=(7,), linear_skip=True)
-    gen, spec = cfg.build(ACT, N_TASKS), cfg.build(ACT, N_TASKS, specialist=True)
-    params = _jitter(_init(spec))
-    padded = pad_into(params, _init(gen), 0)
-    obs, _, desc = _inputs((BATCH,))
-    tid = np.zeros(BATCH, np.int32)
-    same = np.allclose(_apply(gen, padded, obs, tid, desc), _apply(spec, params, obs, tid, desc), rtol=1e-6, atol=1e-7)
-    grads = jax.jit(jax.grad(lambda p: jnp.sum(jnp.sin(gen.apply(p, obs, tid, desc)))))(padded)
-    real = pad_into(jax.tree.map(np.ones_like, params), padded, 0)  # 1 on the specialist's entries, 0 on the padding
-    padding_still = all(np.all(np.asarray(g)[np.asarray(r) == 0] == 0) for g, r in zip(jax.tree.leaves(grads),
-                                                                                          jax.tree.leaves(real)))
-    assert (same and padding_still) == cfg.embeds_specialist()
-    jax.tree.map(np.testing.assert_array_equal, crop_to(padded, params, 0), params)
 
 
 @pytest.mark.parametrize("head", HEADS)

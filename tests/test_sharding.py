@@ -23,7 +23,9 @@ from gensp_jax import sharding as sh
 from gensp_jax.experiment import cli
 from gensp_jax.experiment.checkpoint import Checkpointer
 from gensp_jax.experiment.config import ConfigError, validate
-from gensp_jax.experiment.run import build, enable_compilation_cache, restore_run, train
+from gensp_jax.experiment.build import build, restore_run
+from gensp_jax.experiment.loop import enable_compilation_cache
+from gensp_jax.experiment.run import train
 
 TINY = ["family.horizon=6", "family.n_tasks=4", "trainer.updates=4", "run.chunk_updates=2",
         "run.checkpoint_every_chunks=1", "eval.episodes=16", "run.progress=false", "run.plots=false",

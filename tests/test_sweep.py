@@ -19,8 +19,10 @@ from gensp_jax import evaluate as ev
 from gensp_jax import sweep_vmap as sv
 from gensp_jax.experiment import sweep, sweep_report
 from gensp_jax.experiment.config import ConfigError
-from gensp_jax.experiment.run import restore_run, train
+from gensp_jax.experiment.build import restore_run
+from gensp_jax.experiment.run import train
 from gensp_jax.policies.networks import PolicyConfig
+from gensp_jax.population import make_flat_bc
 from gensp_jax.tasks import scalar_linear
 from gensp_jax.train import bc
 from gensp_jax.train.rollout import family_returns, lane_tasks
@@ -95,9 +97,9 @@ def test_padded_family_gives_the_unpadded_returns(n_tasks):
     policy_fn, gains, _ = ev.oracle_expert(spec, fam)
     obs, actions = bc.record_expert(spec.env, policy_fn, gains, fam, max(counts), jax.random.PRNGKey(4))
     demos = bc.demos_from_episodes(obs, actions, counts)
-    flat = sv.flatten_demos(demos, sum(counts) * 6 + 7)  # 7 padding records
+    flat = bc.flatten_demos(demos, sum(counts) * 6 + 7)  # 7 padding records
     cfg = bc.BCConfig(updates=1)
-    init, update = sv.make_flat_bc(cfg, spec.env, policy, n_max)
+    init, update = make_flat_bc(cfg, spec.env, policy, n_max)
     gen = bc.make_bc(cfg, spec.env, policy, n_max)
     one = bc.make_bc(cfg, spec.env, policy, n_max, specialist=True)
 
@@ -234,10 +236,9 @@ def test_plan_splits_only_on_static_facts(tmp_path):
     assert len(sweep.plan(pts, "sequential")) == 2 and sweep.plan(pts, "sequential")[0].kind == "single"
     with pytest.raises(ConfigError, match="trainer.demos_total"):
         sweep.plan(sweep.make_points(str(tmp_path), base + ["family.n_tasks=3", "trainer.demos_total=64"]))
-    # Several embodiments: every point is its own program (the point vmap does not group lanes).
+    # Several embodiments: their points are vmapped like any others (numbers: the two tests at the end).
     pts = sweep.make_points(str(tmp_path), ["experiment=reacher_multi", "family.n_tasks=4", "seed=0,1"])
-    assert [g.kind for g in sweep.plan(pts)] == ["single", "single"]
-    assert "several embodiments" in sweep.describe_plan(sweep.plan(pts))  # the reason is named
+    assert [g.kind for g in sweep.plan(pts)] == ["vmap"]
 
 
 def test_grid_follows_hydra_order():
@@ -279,3 +280,66 @@ def test_seed_stats_use_student_t():
     x = np.arange(31.0)
     assert seed_stats(x)["ci95"] == pytest.approx(2.042 * x.std(ddof=1) / np.sqrt(31), rel=1e-3)
     assert seed_stats([5.0])["ci95"] == 0.0
+
+
+# ----------------------------------------------------------------------------- several embodiments
+
+
+from test_embodiment import setup  # noqa: E402,F401 (the fixture: a family of two embodiments)
+
+
+def test_several_embodiments_vmap_over_points(setup):
+    """A family of two embodiments (each group its own batch) in the point-vmapped evaluation
+    program: two seeds' populations evaluated as one program give each seed's returns alone
+    (training under the point vmap: `test_several_embodiments_sweep_end_to_end`, slow)."""
+    import functools
+
+    from gensp_jax.experiment.evaluation import _returns
+    from gensp_jax.population import make_population
+    from gensp_jax.train.base import policy_state
+    from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
+
+    env, family, _, _ = setup
+    n, d = family.n_tasks, env.obs_dim
+    policy = PolicyConfig(context="descriptor", head_hidden=(8,), context_dim=4, context_hidden=())
+    gen = make_diffrollout(DiffRolloutConfig(), env, policy.build(d, n), 8)
+    specs = tuple(make_diffrollout(DiffRolloutConfig(), m, policy.build(d, n, specialist=True), 4) for m in env.members)
+    pop = make_population(gen, specs)
+    keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in (0, 1)])
+    evaluate = functools.partial(_returns, gen.act, specs[0].act, env, "two_embodiments", "best_specialist", 8)
+    key = jax.random.PRNGKey(3)
+
+    def one(k, fam):
+        state = pop.init(k, fam)
+        return evaluate(fam, fam, policy_state(state.generalist), policy_state(state.specialists), key)
+
+    stacked, alone = jax.jit(lambda ks, fams: (jax.vmap(one)(ks, fams), [one(k, family) for k in ks]))(
+        keys, sv.stack([family, family]))
+    for i in range(2):  # the same computation per point; only float32 vectorization order may differ
+        for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[i], stacked)), jax.tree.leaves(alone[i])):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    assert not np.allclose(stacked[0][0], stacked[0][1])  # the two seeds' generalists differ
+
+
+@pytest.mark.slow
+def test_several_embodiments_sweep_end_to_end(tmp_path):
+    """gensp-sweep over two seeds of the 2-link + 3-link reacher family: one vmapped program,
+    each point's report (per-arm means, held-out split) as the point trained alone gives it."""
+    tiny = ["experiment=reacher_multi", "family.n_tasks=4", "family.n_heldout=2", "family.horizon=5",
+            "family.frame_skip=1", "trainer.updates=2", "run.chunk_updates=2", "budget.episodes_per_task=2",
+            "eval.episodes=4", "run.plots=false", "run.progress=false", "run.program_cache=null"]
+    sweep_dir = str(tmp_path / "multi")
+    lines = []
+    summary = sweep.run_sweep(sweep_dir, tiny + ["seed=0,1"], log=lines.append, report=False)
+    assert summary["status"] == "finished" and lines[0] == "vmapped path: 2 points in ONE compiled program (vmap)"
+    points = sweep.make_points(sweep_dir, tiny + ["seed=1"])
+    config = dict(points[0].config, run_dir=str(tmp_path / "alone"))
+    alone = train(sweep.validate(config), config, log=lambda *a: None)
+    with open(os.path.join(sweep_dir, "seed=1", "report.json")) as f:
+        inside = json.load(f)
+    assert [e["tasks"] for e in inside["embodiments"]] == [[0, 1], [2, 3]]
+    for pop in ("generalist", "specialists"):
+        np.testing.assert_allclose([t["J"] for t in inside["populations"][pop]["per_task"]],
+                                   [t["J"] for t in alone["populations"][pop]["per_task"]], rtol=1e-5)
+    with open(os.path.join(sweep_dir, "seed=1", "report_heldout.json")) as f:
+        assert [e["tasks"] for e in json.load(f)["embodiments"]] == [[0], [1]]

@@ -13,7 +13,8 @@ group, resampled over seeds first, then episodes (a two-stage bootstrap: the gro
 covers seed-to-seed variation, a single run's only the evaluation noise).
 
 The statistics of a population: per-task J_i, the rho-weighted mean, the worst task, the 10%
-quantile over tasks (and the regret of the mean where an exact oracle exists).
+quantile over tasks (and the regret of the mean where an exact oracle exists). Their types and
+`describe` live in `router.py`, which decides on them; this module estimates and reports.
 """
 
 from __future__ import annotations
@@ -22,41 +23,24 @@ import contextlib
 import dataclasses
 import json
 import os
+import sys
 
 import numpy as np
 
+from gensp_jax import evaluate as ev
+from gensp_jax.deploy import router
+from gensp_jax.deploy.router import STATISTICS, Estimate, TaskSet, describe, interval, statistic
 from gensp_jax.errors import ConfigError
-from gensp_jax.experiment.config import config_diff, training_identity
+from gensp_jax.experiment import memory
+from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
+from gensp_jax.experiment.config import SPLITS, config_diff, training_identity
+from gensp_jax.experiment.build import restore_run
+from gensp_jax.experiment.plots import _plt
+from gensp_jax.experiment.evaluation import population_returns, split_family
+from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, read_config, write_json
+from gensp_jax.oracles import is_linear
 
 POPULATIONS = ("generalist", "specialists")
-STATISTICS = ("mean", "worst", "q10")
-
-
-@dataclasses.dataclass(frozen=True)
-class TaskSet:
-    """What every compared run is evaluated on. `optimal` `[N, E]` (the Riccati policy's returns
-    on the same episodes) and `oracle_J` `[N]` are set for linear families; `oracle_J` alone for
-    families with a closed-form optimum (`oracle: exact`); neither for the rest."""
-
-    family: str
-    split: str
-    weights: np.ndarray
-    tasks: list
-    episodes: int
-    eval_seed: int
-    oracle: str
-    oracle_J: np.ndarray | None = None
-    optimal: np.ndarray | None = None
-
-    @property
-    def n_tasks(self) -> int:
-        return len(self.weights)
-
-    @property
-    def estimator(self) -> str:
-        if self.optimal is not None:
-            return "control variate: exact J* + paired mean of (G - G_opt) on common random numbers"
-        return "Monte Carlo mean on common random numbers"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,34 +56,7 @@ class RunEvaluation:
     data_per_task: list
 
 
-@dataclasses.dataclass(frozen=True)
-class Estimate:
-    """A population's per-task returns: point estimates `J [N]` and bootstrap replicates
-    `replicates [B, N]` (rows resampled alike across runs: pair them by row)."""
-
-    J: np.ndarray
-    replicates: np.ndarray
-
-
 # ----------------------------------------------------------------------------- statistics
-
-
-def statistic(J: np.ndarray, weights: np.ndarray, name: str) -> np.ndarray:
-    """`mean` (rho-weighted), `worst` (min over tasks) or `q10` of `J [..., N]` -> `[...]`."""
-    if name == "mean":
-        return J @ weights
-    if name == "worst":
-        return J.min(axis=-1)
-    if name == "q10":
-        return np.quantile(J, 0.1, axis=-1)
-    raise ValueError(f"statistic: unknown {name!r}; allowed: {', '.join(STATISTICS)}")
-
-
-def interval(point: float, replicates: np.ndarray, confidence: float) -> dict:
-    """{"J", "lo", "hi"}: the point estimate and the percentile interval of its replicates."""
-    tail = 0.5 * (1.0 - confidence)
-    lo, hi = np.quantile(replicates, [tail, 1.0 - tail])
-    return {"J": float(point), "lo": float(lo), "hi": float(hi)}
 
 
 def centered(ts: TaskSet, G: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,20 +97,6 @@ def group_estimate(members: list[Estimate], seed: int) -> Estimate:
     draws = np.random.default_rng([seed, 1 << 20]).integers(0, S, size=(B, S))
     reps = stacked[draws, np.arange(B)[:, None]].mean(axis=1)               # [B, N]
     return Estimate(J=np.mean([m.J for m in members], axis=0), replicates=reps)
-
-
-def describe(est: Estimate, ts: TaskSet, confidence: float) -> dict:
-    """Per-task intervals and the mean / worst / q10 summaries (plus regret on exact oracles)."""
-    w = np.asarray(ts.weights, np.float64)
-    out = {"per_task": [{"task": i, **interval(est.J[i], est.replicates[:, i], confidence)}
-                        for i in range(ts.n_tasks)]}
-    for name in STATISTICS:
-        out[name] = interval(statistic(est.J, w, name), statistic(est.replicates, w, name), confidence)
-    out["worst_task"] = int(np.argmin(est.J))
-    if ts.oracle_J is not None:
-        J_star = float(w @ ts.oracle_J)
-        out["regret"] = interval(J_star - w @ est.J, J_star - est.replicates @ w, confidence)
-    return out
 
 
 def difference(a: Estimate, b: Estimate, weights, name: str, confidence: float) -> dict:
@@ -262,20 +205,13 @@ def unique_names(run_dirs: list[str]) -> list[str]:
 
 def task_set(exp, G: dict, split: str, episodes: int, eval_seed: int) -> TaskSet:
     """The TaskSet of a restored experiment from its `population_returns`."""
-    import jax
-
-    from gensp_jax.experiment.run import split_family
-
     family = split_family(exp, split)
     tasks = [{"task": i, "nearest_train_task": int(family.task_ids[i]),
               **{n: float(v) for n, v in zip(family.descriptor_names, family.raw_descriptor[i])}}
              for i in range(family.n_tasks)]
-    oracle_J, optimal, oracle = None, None, "best_specialist"
-    if G["optimal"] is not None:
-        oracle, oracle_J, optimal = "lqr", np.asarray(G["oracle_J"], np.float64), np.asarray(G["optimal"])
-    elif hasattr(exp.spec.env, "optimal_return"):
-        oracle = "exact"
-        oracle_J = np.asarray(jax.vmap(exp.spec.env.optimal_return)(family.params), np.float64)
+    oracle, oracle_J = ev.oracle_values(exp.spec, family, G["oracle_J"])
+    oracle_J = None if oracle_J is None else np.asarray(oracle_J, np.float64)
+    optimal = None if G["optimal"] is None else np.asarray(G["optimal"])
     return TaskSet(family=exp.spec.name, split=split, weights=np.asarray(family.weights, np.float64),
                    tasks=tasks, episodes=episodes, eval_seed=eval_seed, oracle=oracle,
                    oracle_J=oracle_J, optimal=optimal)
@@ -295,10 +231,6 @@ def evaluate_runs(run_dirs: list[str], split: str = "train", episodes: int | Non
     """Restore every run's latest checkpoint (the `gensp-eval` path) and evaluate it on the same
     tasks with the same key. Defaults (episodes, key) come from the first run's config. Returns
     the TaskSet, the evaluations and the restored (Experiment, state) pairs."""
-    from gensp_jax.experiment import memory
-    from gensp_jax.experiment.run import population_returns, read_config, restore_run, split_family
-    from gensp_jax.oracles import is_linear
-
     if not run_dirs:
         raise ConfigError("run_dir", "give at least one run directory")
     names = unique_names(run_dirs)
@@ -335,8 +267,6 @@ def evaluate_runs(run_dirs: list[str], split: str = "train", episodes: int | Non
 
 def plan_run(ts: TaskSet, run: RunEvaluation, est: dict, descriptor: np.ndarray, router_cfg) -> dict:
     """The router's plan for one run's generalist and specialists (`deployment.json`)."""
-    from gensp_jax.deploy import router
-
     if ts.split != "train":
         raise ConfigError("--split", "deployment plans route the training tasks; use --split train")
     facts = router.task_facts(router_cfg, ts.n_tasks, run.data_per_task)
@@ -391,8 +321,6 @@ def format_table(report: dict, plans: dict | None = None) -> str:
 
 def plot_per_task(path: str, report: dict) -> None:
     """Per-task J_i of every entry and population with its interval, J* as black marks."""
-    from gensp_jax.experiment.plots import _plt
-
     plt = _plt()
     cols = [(e, p) for e in report["entries"] for p in POPULATIONS]
     n = report["n_tasks"]
@@ -420,8 +348,6 @@ def plot_per_task(path: str, report: dict) -> None:
 
 def plot_summary(path: str, report: dict) -> None:
     """Mean, worst task and 10% quantile of every entry and population with intervals."""
-    from gensp_jax.experiment.plots import _plt
-
     plt = _plt()
     cols = [(e, p) for e in report["entries"] for p in POPULATIONS]
     fig, axes = plt.subplots(1, len(STATISTICS), figsize=(4 * len(STATISTICS), 0.45 * len(cols) + 1.8), dpi=100,
@@ -451,10 +377,7 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
     """`gensp-compare` without the argument parsing: evaluate, compare, route every run (on
     the training split), write `compare.json` and plots to `out_dir` and each run's
     `deployment.json` into its run directory. Returns (report, {run name: plan})."""
-    from gensp_jax.deploy.router import load_router_config
-    from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, write_json
-
-    router_cfg = load_router_config(list(deploy_overrides), deploy_config)  # bad input before any work
+    router_cfg = router.load_router_config(list(deploy_overrides), deploy_config)  # bad input before any work
     confidence = router_cfg.confidence if confidence is None else confidence
     router_cfg = dataclasses.replace(router_cfg, confidence=confidence)
     out_dir = out_dir or os.path.join(run_dirs[0] if run_dirs else ".", "compare")
@@ -487,11 +410,6 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
 def main(argv: list[str] | None = None) -> None:
     """`gensp-compare RUN_DIR... [--out DIR] [--split train|heldout] [--episodes K] [--bootstrap B]
     [--confidence C] [--deploy-config FILE] [deploy.KEY=VALUE ...]`."""
-    import sys
-
-    from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
-    from gensp_jax.experiment.config import SPLITS
-
     parser = ArgumentParser(prog="gensp-compare", description=main.__doc__)
     parser.add_argument("args", nargs="+", metavar="RUN_DIR | deploy.KEY=VALUE")
     parser.add_argument("--out", default=None, help="output directory (default FIRST_RUN/compare)")

@@ -28,18 +28,21 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.metadata
+import importlib.util
 import json
 import logging
 import math
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import export as jax_export
 
-from gensp_jax.deploy.task_policy import POLICIES, TaskPolicy
+from gensp_jax.deploy.task_policy import POLICIES, TaskPolicy, _apply, read_deployment
 from gensp_jax.errors import ConfigError
+from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
 from gensp_jax.experiment.rundir import check_writable, path_limits, temp_path, write_files
 
 FORMATS = ("onnx", "stablehlo")
@@ -193,22 +196,18 @@ def opset_range() -> tuple[int, int | None]:
 
 def to_stablehlo(policy: TaskPolicy, platforms=DEFAULT_PLATFORMS):
     """`jax.export.Exported` of the policy, batch dimension symbolic, for `platforms`."""
-    from jax import export
-
-    batch, = export.symbolic_shape("B")
+    batch, = jax_export.symbolic_shape("B")
     c = policy.train_descriptor.shape[1]
     specs = (jax.ShapeDtypeStruct((batch, policy.layout.obs_dim), jnp.float32),
              jax.ShapeDtypeStruct((batch,), jnp.int32), jax.ShapeDtypeStruct((batch, c), jnp.float32))
-    return export.export(jax.jit(policy_fn(policy)), platforms=tuple(platforms))(*specs)
+    return jax_export.export(jax.jit(policy_fn(policy)), platforms=tuple(platforms))(*specs)
 
 
 def load_stablehlo(path: str):
     """(`jax.export.Exported`, metadata) of a `.stablehlo` file and the JSON beside it; call it
     as `jax.jit(exported.call)(obs, task_id, descriptor)` (unjitted, every call re-traces)."""
-    from jax import export
-
     with open(path, "rb") as f:
-        exported = export.deserialize(bytearray(f.read()))
+        exported = jax_export.deserialize(bytearray(f.read()))
     meta_path = os.path.splitext(path)[0] + ".json"
     meta = None
     if os.path.exists(meta_path):
@@ -219,9 +218,7 @@ def load_stablehlo(path: str):
 
 def stablehlo_parity(blob: bytes, inputs, reference, tolerance: float) -> dict:
     """Deserialize the artifact, call it on the batch `inputs`, compare with `reference`."""
-    from jax import export
-
-    exported = export.deserialize(bytearray(blob))
+    exported = jax_export.deserialize(bytearray(blob))
     return merge_parity([parity(reference, np.asarray(exported.call(*inputs)), tolerance)], [len(inputs[0])])
 
 
@@ -261,8 +258,6 @@ def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int 
             raise ConfigError("--format", f"unknown {f!r}; allowed: {', '.join(FORMATS)}, all")
     names = artifact_names(policy.kind, formats)
     check_out(out_dir, names, force)
-    from gensp_jax.deploy.task_policy import _apply
-
     inputs = random_inputs(policy, jax.random.PRNGKey(seed), batch)
     reference = np.asarray(_apply(policy, *inputs))  # what TaskPolicy.act computes
     meta = {**policy.metadata(), "source": source or {}, "artifacts": {}}
@@ -318,9 +313,7 @@ def check_out(out_dir: str, names: list[str], force: bool = False) -> None:
 
 
 def _version(package: str) -> str:
-    from importlib.metadata import version
-
-    return version(package)
+    return importlib.metadata.version(package)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -331,8 +324,6 @@ def _expected_kind(run_dir: str, policy: str) -> str | None:
     alone (no restore); None where that file cannot tell (the load then reports it)."""
     if policy != "deployed":
         return policy
-    from gensp_jax.deploy.task_policy import read_deployment
-
     try:
         mask = np.asarray(read_deployment(run_dir)["use_specialist"], bool)
     except ConfigError:
@@ -351,8 +342,6 @@ def check_flags(tolerance: float, opset: int, platforms: str, formats) -> tuple[
     if not (math.isfinite(tolerance) and tolerance > 0):
         raise ConfigError("--tolerance", f"must be a finite number > 0, got {tolerance!r}")
     lo, hi = opset_range()
-    import importlib.util
-
     if "onnx" in formats and (hi is None or importlib.util.find_spec("jax2onnx") is None):
         raise ConfigError("--format", "onnx needs jax2onnx: pip install 'gensp_jax[export]' and "
                           "pip install --no-deps 'jax2onnx==0.17.1'")
@@ -393,8 +382,6 @@ def main(argv: list[str] | None = None) -> None:
     the metadata JSON last. Exit status: 0 written; 2 bad input, an unusable --out, existing
     files without --force, or a write error (`error: PATH: reason`, temp files removed); 4 an
     exported graph disagrees with the JAX policy beyond --tolerance (nothing written)."""
-    from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
-
     lo, hi = opset_range()
     parser = ArgumentParser(prog="gensp-export", description=main.__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

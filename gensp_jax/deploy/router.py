@@ -18,6 +18,9 @@ Per task i, with bootstrap intervals of J_i for both populations of one run:
 The plan is `generalist` (every task), `specialists` (every task) or `hybrid`: the generalist
 backbone with specialists for the tasks that fail its criteria. Pure functions on arrays; the
 CLI (`gensp-compare`) writes the result as `deployment.json` in the run directory.
+
+The estimates it decides on are defined here too (`TaskSet`, `Estimate`, `interval`,
+`describe`): `compare.py` computes them and imports them from here.
 """
 
 from __future__ import annotations
@@ -28,15 +31,90 @@ import os
 from typing import Any
 
 import numpy as np
+import yaml
 
-from gensp_jax.deploy.compare import Estimate, TaskSet, describe, interval
 from gensp_jax.configs import CONFIG_DIR
 from gensp_jax.errors import ConfigError
 
 CRITERIA = ("worst_case_floor", "data_scarcity", "dynamics_similarity", "mean_regret")
 PLANS = ("generalist", "specialists", "hybrid")
+STATISTICS = ("mean", "worst", "q10")
 # Beside the Hydra groups, not one of them: the router's config is not part of a training run's.
 DEFAULTS_PATH = os.path.join(CONFIG_DIR, "deploy.yaml")
+
+
+# ----------------------------------------------------------------------------- estimates
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSet:
+    """What every compared run is evaluated on. `optimal` `[N, E]` (the Riccati policy's returns
+    on the same episodes) and `oracle_J` `[N]` are set for linear families; `oracle_J` alone for
+    families with a closed-form optimum (`oracle: exact`); neither for the rest."""
+
+    family: str
+    split: str
+    weights: np.ndarray
+    tasks: list
+    episodes: int
+    eval_seed: int
+    oracle: str
+    oracle_J: np.ndarray | None = None
+    optimal: np.ndarray | None = None
+
+    @property
+    def n_tasks(self) -> int:
+        return len(self.weights)
+
+    @property
+    def estimator(self) -> str:
+        if self.optimal is not None:
+            return "control variate: exact J* + paired mean of (G - G_opt) on common random numbers"
+        return "Monte Carlo mean on common random numbers"
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """A population's per-task returns: point estimates `J [N]` and bootstrap replicates
+    `replicates [B, N]` (rows resampled alike across runs: pair them by row)."""
+
+    J: np.ndarray
+    replicates: np.ndarray
+
+
+def statistic(J: np.ndarray, weights: np.ndarray, name: str) -> np.ndarray:
+    """`mean` (rho-weighted), `worst` (min over tasks) or `q10` of `J [..., N]` -> `[...]`."""
+    if name == "mean":
+        return J @ weights
+    if name == "worst":
+        return J.min(axis=-1)
+    if name == "q10":
+        return np.quantile(J, 0.1, axis=-1)
+    raise ValueError(f"statistic: unknown {name!r}; allowed: {', '.join(STATISTICS)}")
+
+
+def interval(point: float, replicates: np.ndarray, confidence: float) -> dict:
+    """{"J", "lo", "hi"}: the point estimate and the percentile interval of its replicates."""
+    tail = 0.5 * (1.0 - confidence)
+    lo, hi = np.quantile(replicates, [tail, 1.0 - tail])
+    return {"J": float(point), "lo": float(lo), "hi": float(hi)}
+
+
+def describe(est: Estimate, ts: TaskSet, confidence: float) -> dict:
+    """Per-task intervals and the mean / worst / q10 summaries (plus regret on exact oracles)."""
+    w = np.asarray(ts.weights, np.float64)
+    out = {"per_task": [{"task": i, **interval(est.J[i], est.replicates[:, i], confidence)}
+                        for i in range(ts.n_tasks)]}
+    for name in STATISTICS:
+        out[name] = interval(statistic(est.J, w, name), statistic(est.replicates, w, name), confidence)
+    out["worst_task"] = int(np.argmin(est.J))
+    if ts.oracle_J is not None:
+        J_star = float(w @ ts.oracle_J)
+        out["regret"] = interval(J_star - w @ est.J, J_star - est.replicates @ w, confidence)
+    return out
+
+
+# ----------------------------------------------------------------------------- config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,7 +186,6 @@ def validate_router_config(values: dict) -> RouterConfig:
 def load_router_config(overrides: list[str] = (), path: str | None = None) -> RouterConfig:
     """Defaults from `gensp_jax/configs/deploy.yaml`, then the YAML at `path`, then dotted
     `overrides` (`deploy.KEY=VALUE` or `KEY=VALUE`, values parsed as YAML)."""
-    import yaml
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 

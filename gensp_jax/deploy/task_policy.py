@@ -27,6 +27,8 @@ from flax import struct
 
 from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import descriptor_scaling
+from gensp_jax.experiment.build import restore_run
+from gensp_jax.train.base import policy_state
 
 KINDS = ("generalist", "specialists", "hybrid")
 POLICIES = ("deployed",) + KINDS[:2]
@@ -169,8 +171,6 @@ class TaskPolicy:
     def from_experiment(cls, exp, state, kind: str = "generalist", use_specialist=None) -> "TaskPolicy":
         """From a built `Experiment` and its `PopulationState` (`restore_run`). `kind` generalist
         or specialists routes every task to one population; `use_specialist [N]` routes per task."""
-        from gensp_jax.train.base import policy_state
-
         if kind not in KINDS[:2] and use_specialist is None:
             raise ValueError(f"kind: unknown {kind!r}; allowed: generalist, specialists (or give use_specialist)")
         family, env = exp.spec.train, exp.spec.env
@@ -178,7 +178,7 @@ class TaskPolicy:
         check_descriptor_scaling(family, loc, scale)
         n = family.n_tasks
         layout = Layout(family=exp.spec.name, n_tasks=n, obs_dim=env.obs_dim, act_dim=env.act_dim,
-                        n_actions=getattr(env, "n_actions", None), descriptor_names=tuple(family.descriptor_names),
+                        n_actions=env.n_actions, descriptor_names=tuple(family.descriptor_names),
                         horizon=env.horizon, discount=env.discount)
         policy = cls(generalist=_drop_counters(policy_state(state.generalist)),
                      specialists=_drop_counters(policy_state(state.specialists)),
@@ -194,8 +194,6 @@ class TaskPolicy:
         checkpoint that restores; `deployed` routes as its
         `deployment.json` says (written by `gensp-compare`), `generalist`/`specialists` use one
         population everywhere."""
-        from gensp_jax.experiment.run import restore_run
-
         if policy not in POLICIES:
             raise ConfigError("policy", f"unknown {policy!r}; allowed: {', '.join(POLICIES)}")
         plan = read_deployment(run_dir) if policy == "deployed" else None

@@ -8,7 +8,6 @@ taken at save). A restore tries the newest step first and falls back past damage
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import hashlib
 import inspect
@@ -21,6 +20,7 @@ import sys
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 from gensp_jax.errors import ConfigError, NonFiniteState
 from gensp_jax.experiment.config import config_diff, training_identity
@@ -213,8 +213,6 @@ def _free_path(path: str) -> str:
 
 def _sync_processes(name: str) -> None:
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 

@@ -14,11 +14,18 @@ Exit statuses, the same for every console script:
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import signal
 import sys
 
+import jax
+
 from gensp_jax.configs import CONFIG_DIR, config_groups, search_dirs  # noqa: F401 (re-exported)
+from gensp_jax.errors import ConfigError, NonFiniteState
+from gensp_jax.experiment.config import SPLITS, validate
+from gensp_jax.experiment.report import format_table
+from gensp_jax.experiment.run import evaluate_run, train
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
@@ -42,8 +49,6 @@ class ArgumentParser(argparse.ArgumentParser):
 def one_line(e: BaseException) -> str | None:
     """The one line an error of the environment deserves, or None for an error of ours (a bug:
     its traceback is worth more than a line)."""
-    from gensp_jax.errors import ConfigError
-
     if isinstance(e, ConfigError):
         return str(e)
     if isinstance(e, OSError):
@@ -63,12 +68,9 @@ def one_line(e: BaseException) -> str | None:
 def guarded(main):
     """A console script's `main` with the exit statuses above: errors of the input or the
     environment as one line, never a traceback."""
-    import functools
 
     @functools.wraps(main)
     def run(*args, **kwargs):
-        from gensp_jax.errors import NonFiniteState
-
         try:
             return main(*args, **kwargs)
         except NonFiniteState as e:
@@ -98,10 +100,6 @@ def check_group_overrides(args: list[str]) -> None:
 @guarded
 def _train_task(cfg) -> None:
     from omegaconf import OmegaConf
-
-    from gensp_jax.experiment.config import validate
-    from gensp_jax.experiment.report import format_table
-    from gensp_jax.experiment.run import train
 
     config = OmegaConf.to_container(cfg, resolve=True)
     config.pop("hydra", None)
@@ -154,8 +152,6 @@ def train_entry() -> None:
     CPU, a tenth of the seed lab. Runs under jax.distributed keep the normal exit (its
     shutdown hook tells the coordinator)."""
     train_main()
-    import jax
-
     if not jax.distributed.is_initialized():
         sys.stdout.flush()
         sys.stderr.flush()
@@ -166,8 +162,6 @@ def train_entry() -> None:
 def eval_main(argv: list[str] | None = None) -> None:
     """`gensp-eval RUN_DIR [--split train|heldout] [--episodes K]`: the newest checkpoint that
     restores, evaluated, written to RUN_DIR/report_<split>.json."""
-    from gensp_jax.experiment.config import SPLITS
-
     parser = ArgumentParser(prog="gensp-eval", description=eval_main.__doc__)
     parser.add_argument("run_dir")
     parser.add_argument("--split", default="train", choices=SPLITS)
@@ -175,9 +169,6 @@ def eval_main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.episodes is not None and args.episodes < 2:
         fail(f"--episodes: must be an integer >= 2 (a standard error needs two), got {args.episodes}")
-    from gensp_jax.experiment.report import format_table
-    from gensp_jax.experiment.run import evaluate_run
-
     report = evaluate_run(args.run_dir, args.split, args.episodes)
     print(format_table(report))
     print(f"wrote {os.path.join(args.run_dir, f'report_{args.split}.json')}")

@@ -48,7 +48,7 @@ def lane_state_bytes(env, family) -> int:
     shapes; for several embodiments, the largest member's)."""
     task = jax.tree.map(lambda p: jax.ShapeDtypeStruct(np.shape(p)[1:], np.asarray(p).dtype), family.params)
     key = jax.eval_shape(jax.random.PRNGKey, 0)  # abstract all the way: nothing is compiled
-    members = getattr(env, "members", None) or (env,)  # several embodiments: the largest lane's state
+    members = env.members or (env,)  # several embodiments: the largest lane's state
     return max(tree_bytes(jax.eval_shape(m.reset, key, task)) for m in members)
 
 

@@ -34,6 +34,7 @@ import tempfile
 from typing import Any, Callable, Sequence
 
 import jax
+from jax._src.tree_util import default_registry  # the registry jax.tree.flatten uses
 
 PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _VERSIONED = ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "brax")
@@ -167,8 +168,6 @@ def tree_to_json(tree: jax.tree_util.PyTreeDef):
 
 def tree_from_json(obj) -> jax.tree_util.PyTreeDef:
     """The inverse of `tree_to_json`; raises on a type outside `TRUSTED_PACKAGES`."""
-    from jax._src.tree_util import default_registry  # the registry jax.tree.flatten uses
-
     if obj is None:
         return jax.tree.structure(0)
     name, aux, children = obj

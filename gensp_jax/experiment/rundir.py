@@ -26,6 +26,7 @@ import stat
 import tempfile
 
 from gensp_jax.errors import ConfigError
+from gensp_jax.experiment.config import config_diff, training_identity
 
 LOCK_FILE = ".lock"
 
@@ -267,3 +268,65 @@ def write_json(path: str, tree) -> None:
 def write_text(path: str, text: str) -> None:
     """`text` into `path` atomically (`write_files`)."""
     write_files(os.path.dirname(path) or ".", {os.path.basename(path): text.encode()})
+
+
+# ----------------------------------------------------------------------------- a run's files
+
+
+def read_config(run_dir: str) -> dict | None:
+    """The run's stored `config.json` (None where there is none); a file that is not a JSON
+    object is a one-line error."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isfile(path):
+        return None
+    try:
+        with open(path) as f:
+            config = json.load(f)
+    except (ValueError, UnicodeDecodeError, RecursionError) as e:  # RecursionError: nested 10^5 deep
+        raise ConfigError("run_dir", f"{path} is not valid JSON ({str(e)[:100]}); the run directory is damaged") from None
+    if not isinstance(config, dict):
+        raise ConfigError("run_dir", f"{path} holds no config object")
+    return config
+
+
+def check_resumable(run_dir: str, config: dict) -> bool:
+    """True if run_dir holds a run to resume; raises if it holds a different run."""
+    saved = read_config(run_dir)
+    if saved is None:
+        return False
+    diff = config_diff(training_identity(saved), training_identity(config))
+    if diff:
+        raise ConfigError("run_dir", f"{run_dir} holds a run with a different config (differs in: "
+                          f"{', '.join(diff)}); choose a new run_dir")
+    return True
+
+
+def read_metrics(run_dir: str, up_to_step: int | None = None) -> list[dict]:
+    """The rows of `metrics.jsonl` (up to `up_to_step`). A last line cut short (a kill while it
+    was written) is dropped: the chunk it belonged to is not in any checkpoint either."""
+    path = os.path.join(run_dir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        lines = [line for line in f if line.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if i + 1 == len(lines):
+                break
+            raise ConfigError("run_dir", f"{path} line {i + 1} is not JSON; the metrics file is damaged") from None
+        if not isinstance(row, dict) or not isinstance(row.get("step"), int):
+            raise ConfigError("run_dir", f"{path} line {i + 1} is not a metrics row")
+        rows.append(row)
+    return [r for r in rows if up_to_step is None or r["step"] <= up_to_step]
+
+
+def write_metrics(run_dir: str, rows: list[dict]) -> None:
+    write_text(os.path.join(run_dir, "metrics.jsonl"), "".join(json.dumps(r) + "\n" for r in rows))
+
+
+def append_metrics(run_dir: str, row: dict) -> None:
+    with open(os.path.join(run_dir, "metrics.jsonl"), "a") as f:
+        f.write(json.dumps(row) + "\n")

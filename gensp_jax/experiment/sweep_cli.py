@@ -9,7 +9,10 @@ from __future__ import annotations
 import os
 import sys
 
+from gensp_jax.errors import ConfigError
+from gensp_jax.experiment import sweep
 from gensp_jax.experiment.cli import ArgumentParser, check_group_overrides, fail, guarded
+from gensp_jax.experiment.sweep_report import write_study
 
 
 @guarded
@@ -26,9 +29,6 @@ def sweep_main(argv: list[str] | None = None) -> None:
     parser.add_argument("--path", default="auto", help="auto | sequential")
     parser.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     args = parser.parse_args(argv)
-    from gensp_jax.errors import ConfigError
-    from gensp_jax.experiment import sweep
-
     plain, sweeps = sweep.split_overrides(args.overrides)
     swept = [o for key, grid in sweeps.items() for (o,) in sweep.expand_grid({key: grid})]
     check_group_overrides(plain + swept)  # e.g. policy=film,nope: one line naming the option
@@ -60,7 +60,5 @@ def sweep_report_main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not os.path.isdir(args.sweep_dir):
         fail(f"SWEEP_DIR: {args.sweep_dir} is not a directory")
-    from gensp_jax.experiment.sweep_report import write_study
-
     write_study(args.sweep_dir, heldout=args.heldout, plots=not args.no_plots)
     print(f"wrote {os.path.join(args.sweep_dir, 'sweep_report.json')}")

@@ -16,9 +16,16 @@ import os
 
 import numpy as np
 
-from gensp_jax.experiment.sweep_report import POPS, feature
-
+POPS = ("generalist", "specialists")
 COLORS = {"generalist": "C0", "specialists": "C3"}
+
+
+def feature(pop: str, d: float, N, n):
+    """The lesson's estimation-error shape: sqrt(d N / n) (specialists) or sqrt(d / n). Here, not
+    in `sweep_report` (which fits it and imports it from here), so that the report can draw
+    these plots without a circle."""
+    N, n = np.broadcast_arrays(np.asarray(N, np.float64), np.asarray(n, np.float64))
+    return np.sqrt(d * N / n) if pop == "specialists" else np.sqrt(d / n)
 
 
 def _plt():

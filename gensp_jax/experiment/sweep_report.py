@@ -32,12 +32,18 @@ import json
 import math
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gensp_jax.errors import ConfigError
+from gensp_jax.experiment.config import validate
+from gensp_jax.experiment import sweep_plots
+from gensp_jax.experiment.run import evaluate_run
 from gensp_jax.experiment.rundir import write_json
-
-POPS = ("generalist", "specialists")
+from gensp_jax.experiment.sweep_plots import POPS, feature
+from gensp_jax.policies.networks import PolicyConfig
+from gensp_jax.tasks import FAMILIES
 
 
 def _read(path):
@@ -52,21 +58,13 @@ def _read(path):
 
 
 @functools.lru_cache(maxsize=None)
-def _actor_params(policy_json: str, family: str, family_json: str, n_tasks: int, trainer: str) -> tuple[int, int]:
-    """(d_generalist, d_specialist): actor parameter counts (plus BC/PPO's log-std vector)."""
-    import jax
-    import jax.numpy as jnp
-
-    from gensp_jax.policies.networks import PolicyConfig
-    from gensp_jax.tasks import FAMILIES
-
-    kwargs = json.loads(family_json)
-    spec = FAMILIES[family](**kwargs)
-    policy = PolicyConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(policy_json).items()})
+def _actor_params(policy: PolicyConfig, family: str, family_json: str, n_tasks: int, trainer: str) -> tuple[int, int]:
+    """(d_generalist, d_specialist): actor parameter counts (plus BC/PPO's log-std vector) of a
+    validated point config's policy on its family."""
+    spec = FAMILIES[family](**json.loads(family_json))
     env = spec.env
-    n_actions = getattr(env, "n_actions", None)
-    out = n_actions or env.act_dim
-    extra = env.act_dim if trainer in ("bc", "ppo", "bc_rl") and not n_actions else 0
+    out = env.n_actions or env.act_dim
+    extra = env.act_dim if trainer in ("bc", "ppo", "bc_rl") and not env.n_actions else 0
     obs = jnp.zeros((env.obs_dim,))
     desc = jnp.asarray(spec.train.descriptor[0])
     counts = []
@@ -93,9 +91,9 @@ def load_point(run_dir: str) -> dict | None:
     if report.get("status") != "finished":
         return None
     n, kind = _data_budget(report)
-    family = {k: v for k, v in config["family"].items() if k != "name"}
-    d_gen, d_spec = _actor_params(json.dumps(config["policy"], sort_keys=True), config["family"]["name"],
-                                  json.dumps(family, sort_keys=True), report["n_tasks"], report["trainer"])
+    cfg = validate({**config, "run_dir": run_dir})  # a point's stored config is input like any other
+    d_gen, d_spec = _actor_params(cfg.policy, cfg.family, json.dumps(cfg.family_kwargs, sort_keys=True),
+                                  report["n_tasks"], cfg.trainer_name)
     keys = ("mean", "mean_stderr", "worst", "q10", "regret", "regret_rel", "worst_task_regret",
             "worst_task_regret_rel")
     rec = {"name": os.path.basename(os.path.normpath(run_dir)), "seed": config.get("seed"),
@@ -188,12 +186,6 @@ def _r2(y, pred) -> float:
 def _rel_rmse(y, pred) -> float:
     y, pred = np.asarray(y, np.float64), np.asarray(pred, np.float64)
     return float(np.sqrt(np.mean((y - pred) ** 2)) / max(np.mean(np.abs(y)), 1e-300))
-
-
-def feature(pop: str, d: float, N, n):
-    """The lesson's estimation-error shape: sqrt(d N / n) (specialists) or sqrt(d / n)."""
-    N, n = np.broadcast_arrays(np.asarray(N, np.float64), np.asarray(n, np.float64))
-    return np.sqrt(d * N / n) if pop == "specialists" else np.sqrt(d / n)
 
 
 def fit_scalings(cells: list[dict]) -> dict:
@@ -320,8 +312,6 @@ def write_study(sweep_dir: str, heldout: bool = False, plots: bool = True, log=p
     """Rebuild `sweep_report.json` and the plots from the finished points in `sweep_dir`.
     heldout: first evaluate the held-out split of points that lack `report_heldout.json`."""
     if heldout:
-        from gensp_jax.experiment.run import evaluate_run
-
         for name in sorted(os.listdir(sweep_dir)):
             d = os.path.join(sweep_dir, name)
             if os.path.exists(os.path.join(d, "report.json")) and not os.path.exists(os.path.join(d, "report_heldout.json")):
@@ -332,8 +322,6 @@ def write_study(sweep_dir: str, heldout: bool = False, plots: bool = True, log=p
     study = build_study(points, sweep_dir)
     write_json(os.path.join(sweep_dir, "sweep_report.json"), study)  # an r^2 of constant data: null
     if plots:
-        from gensp_jax.experiment import sweep_plots
-
         study["plots"] = sweep_plots.write_all(sweep_dir, study)
     log(format_study(study))
     return study

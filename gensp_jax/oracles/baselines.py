@@ -23,7 +23,7 @@ def oracle_returns(spec: FamilySpec, family=None) -> jax.Array:
     return f(fam.params)
 
 
-def linear_baselines(spec: FamilySpec, family=None, series_order: int = 2) -> dict[str, jax.Array]:
+def linear_baselines(spec: FamilySpec, family=None, series_order: int = 2, n_train=None) -> dict[str, jax.Array]:
     """Per-task exact returns `[N]` of the lesson's linear designs on `family` (default: train).
     Pure and traceable: jit it (or call it inside a jitted evaluation).
 
@@ -33,6 +33,9 @@ def linear_baselines(spec: FamilySpec, family=None, series_order: int = 2) -> di
     - grid_search (scalar families): the lab's stationary k on linspace(-5, 0, 51);
     - series_order{k} (scalar families): the Taylor series of k(a) around the training mean a0,
       a descriptor-conditioned generalist of order k (order 1 and `series_order`).
+
+    n_train: the real training tasks when `spec.train` is padded with weight-0 ghost tasks (a
+    sweep group's evaluation; traced), so the series' a0 is their mean; None: all tasks.
     """
     env = spec.env
     fam = spec.train if family is None else family
@@ -50,7 +53,9 @@ def linear_baselines(spec: FamilySpec, family=None, series_order: int = 2) -> di
         ks = jnp.linspace(-5.0, 0.0, 51)
         out["grid_search"] = jax.vmap(lambda t: lqr.grid_search_gain(t, g, H, ks)[1])(fam.params)
         a = fam.params.A[:, 0, 0]
-        a0 = jnp.mean(spec.train.params.A[:, 0, 0])
+        a_train = spec.train.params.A[:, 0, 0]
+        a0 = (jnp.mean(a_train) if n_train is None else
+              jnp.sum(jnp.where(jnp.arange(a_train.shape[0]) < n_train, a_train, 0.0)) / n_train)
         p0 = spec.train[0]
 
         def task_of(a_):

@@ -13,6 +13,9 @@ W = noise_chol noise_chol'. All functions take ONE task; vmap them over a family
 - `averaged_model_gain`: the MATLAB section's "generalist LQR" designed on the mean model.
 - `series_gain_coefficients`: the Mathematica section's Taylor series of the optimal gain in a
   task parameter, computed with JAX forward-mode derivatives.
+- `care_scalar_gain`, `care_scalar_series_coefficients`: the Mathematica section as written,
+  the continuous-time scalar law K(a) = R^-1 B^T P (continuous algebraic Riccati equation) and
+  its Taylor series around a0 (for b = q = 1, r = 0.1: a + sqrt(a^2 + 10)).
 """
 
 from __future__ import annotations
@@ -144,3 +147,34 @@ def series_gain(coefs: jax.Array, a: jax.Array, a0: float) -> jax.Array:
     a = jnp.asarray(a)
     powers = (a[..., None] - a0) ** jnp.arange(coefs.shape[0]).reshape((1,) * a.ndim + (-1,))
     return powers @ coefs
+
+
+def care_scalar_gain(a, b: float = 1.0, q: float = 1.0, r: float = 0.1) -> jax.Array:
+    """The Mathematica section's law: K(a) = R^-1 B^T P `[...]` (the shape of `a`) of the
+    continuous-time scalar system x' = a x + b u with cost integral(q x^2 + r u^2), u = -K x.
+
+    P is the stabilizing (positive) root of the algebraic Riccati equation
+    2 a p - (b^2 / r) p^2 + q = 0, so K(a) = (a + sqrt(a^2 + b^2 q / r)) / b, and the closed loop
+    a - b K(a) = -sqrt(a^2 + b^2 q / r) is stable; for b = q = 1, r = 0.1: K(a) = a + sqrt(a^2 + 10).
+    Needs b != 0, q > 0, r > 0. Continuous time, undiscounted: not the discrete discounted gain
+    of `stationary_gain` / `series_gain_coefficients`, which the linear families use.
+    """
+    a = jnp.asarray(a, jnp.result_type(float))
+    p = r * (a + jnp.sqrt(a * a + b * b * q / r)) / (b * b)
+    return b * p / r
+
+
+def care_scalar_series_coefficients(a0: float = 0.0, order: int = 2, b: float = 1.0, q: float = 1.0,
+                                    r: float = 0.1) -> jax.Array:
+    """Taylor coefficients `[order + 1]` of `care_scalar_gain` around a0: the Mathematica
+    section's `Series[k[a], {a, a0, order}]`, K(a) ~= sum_j coef[j] (a - a0)^j (evaluate with
+    `series_gain(coefs, a, a0)`). Nested `jax.jacfwd` of the closed form; at a0 = 0 they are
+    sqrt(q / r), 1 / b, sqrt(r / q) / (2 b^2), 0, ... (b > 0): for b = q = 1, r = 0.1,
+    sqrt(10) + a + a^2 / (2 sqrt(10)).
+    """
+    f = lambda a: care_scalar_gain(a, b, q, r)
+    coefs = []
+    for j in range(order + 1):
+        coefs.append(f(jnp.asarray(a0, jnp.result_type(float))) / math.factorial(j))
+        f = jax.jacfwd(f)
+    return jnp.stack(coefs)

@@ -174,15 +174,11 @@ class PolicyConfig:
     head_penalty: float = bounded(0.0, ge=0)
     linear_skip: bool = False
 
-    def embeds_specialist(self) -> bool:
-        """Whether a specialist's params (`build(specialist=True)`: context none, one task),
-        zero-padded into the generalist's shapes (`pad_into`), make the generalist's net compute
-        the specialist's function on task id 0 with zero gradients on the padding. That holds
-        where the padding only meets z = 0: an embedding or a descriptor MLP with zero params
-        gives z = 0, the layer after z's concatenation gets zero rows for it, the skip's gain
-        is linear in z, and the extra per-task heads are never indexed. It fails for a one-hot
-        context (z is not 0) and FiLM with a context (its bias shifts the features whatever z)."""
-        return self.context in ("none", "task_id", "descriptor") and (self.head != "film" or self.context == "none")
+    def shapes_depend_on_n(self) -> bool:
+        """Whether the generalist's parameter shapes depend on the number of tasks N (a task-id
+        embedding table, a one-hot input, one head per task): decided here only; a sweep pads
+        N to its largest only where they do not."""
+        return self.context in ("task_id", "one_hot") or self.head == "multihead"
 
     def build(self, act_dim: int, n_tasks: int, specialist: bool = False,
               value_head: bool = False, out_scale: float = 1.0, critic: bool = False,
@@ -197,36 +193,3 @@ class PolicyConfig:
             activation=self.activation, value_head=value_head, out_scale=out_scale,
             skip_dim=0 if critic or not self.linear_skip else (act_dim if skip_dim is None else skip_dim),
         )
-
-
-def fits_into(small, big, lead: int) -> bool:
-    """Whether every leaf of `small` (leaves with `lead` leading batch axes) has a leaf at the
-    same path of `big`, of as many axes and no larger along any (`pad_into`)."""
-    shapes = {jax.tree_util.keystr(p): x.shape for p, x in jax.tree_util.tree_flatten_with_path(big)[0]}
-    for path, x in jax.tree_util.tree_flatten_with_path(small)[0]:
-        ref = shapes.get(jax.tree_util.keystr(path))
-        if ref is None or len(ref) != x.ndim - lead or any(a > b for a, b in zip(x.shape[lead:], ref)):
-            return False
-    return True
-
-
-def pad_into(small, big, lead: int):
-    """`small`'s leaves in `big`'s structure and shapes (after `lead` leading axes of `small`):
-    zero-padded at the end of every axis, zeros where `small` has no leaf at that path."""
-    leaves = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_flatten_with_path(small)[0]}
-    batch = jax.tree.leaves(small)[0].shape[:lead]
-
-    def one(path, ref):
-        x = leaves.get(jax.tree_util.keystr(path))
-        if x is None:
-            return jnp.zeros(batch + ref.shape, ref.dtype)
-        return jnp.pad(x, [(0, 0)] * lead + [(0, b - a) for a, b in zip(x.shape[lead:], ref.shape)])
-
-    return jax.tree_util.tree_map_with_path(one, big)
-
-
-def crop_to(big, small, lead: int):
-    """The inverse of `pad_into`: `small`'s structure, each leaf the leading corner of `big`'s."""
-    leaves = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_flatten_with_path(big)[0]}
-    return jax.tree_util.tree_map_with_path(
-        lambda p, x: leaves[jax.tree_util.keystr(p)][tuple(slice(0, d) for d in x.shape)], small)

@@ -15,7 +15,7 @@ import numpy as np
 from flax import struct
 
 from gensp_jax.errors import ConfigError
-from gensp_jax.tasks.base import make_family
+from gensp_jax.tasks.base import Env, make_family
 from gensp_jax.tasks.linear import FamilySpec
 
 
@@ -28,10 +28,11 @@ class BanditParams:
 
 
 @dataclasses.dataclass(frozen=True)
-class BanditEnv:
-    """One pull per episode; actions are arm indices (int32 `[]`), the observation is `[0.]`."""
+class BanditEnv(Env):
+    """One pull per episode; actions are arm indices (int32 `[]`, `n_actions` arms), the
+    observation is `[0.]`; the optimum is closed-form (`optimal_action`, `optimal_return`)."""
 
-    n_actions: int
+    n_actions: int = dataclasses.field()  # required: `field()`, or it would default to `Env`'s None
     obs_dim: int = 1
     act_dim: int = 1
     horizon: int = 1

@@ -8,7 +8,7 @@ policy, and the task distribution rho.
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -19,12 +19,26 @@ PyTree = Any
 
 
 class Env(Protocol):
-    """Pure single-task, single-episode dynamics. Static facts are plain (hashable) fields."""
+    """Pure single-task, single-episode dynamics. Static facts are plain (hashable) fields.
+
+    Capabilities are declared, never probed: an env class names `Env` as its base and overrides
+    these defaults (a dataclass field doing so needs `= dataclasses.field()`, else it defaults to
+    None). They are no dataclass fields: an env's repr and hash stay its own fields'.
+      n_actions: how many discrete actions (an action is an int32 index `[]`); None: continuous.
+      members: the env of each embodiment group (`tasks.embodiment.EmbodimentEnv`); None: one.
+      optimal_return(task) -> []: the exact J_i(pi_i*) of one task (bandits); None where no closed
+        form is known here (the linear families' is `oracles.lqr`'s, a policy).
+      optimal_action(task): the optimal state-independent action (a bandit's best arm); or None.
+    """
 
     obs_dim: int
     act_dim: int
     horizon: int
     discount: float
+    n_actions: int | None = None
+    members: tuple[Env, ...] | None = None
+    optimal_return: Callable[[PyTree], jax.Array] | None = None
+    optimal_action: Callable[[PyTree], jax.Array] | None = None
 
     def reset(self, key: jax.Array, task: PyTree) -> PyTree:
         """Initial state of one episode of `task` (one slice of a family's params)."""

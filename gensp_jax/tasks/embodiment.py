@@ -27,8 +27,9 @@ from gensp_jax.tasks.base import Env, TaskFamily
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class PaddedEnv:
-    """One embodiment `inner` in the common spaces `[obs_dim]`, `[act_dim]`.
+class PaddedEnv(Env):
+    """One embodiment `inner` in the common spaces `[obs_dim]`, `[act_dim]`: continuous actions,
+    one embodiment, no closed-form optimum (`Env`'s defaults).
 
     obs_index: `[inner.obs_dim]` slot of each of `inner`'s observation entries in the common
     observation (entries with the same meaning share a slot across embodiments, e.g. joint j's
@@ -92,12 +93,12 @@ class PaddedEnv:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class EmbodimentEnv:
+class EmbodimentEnv(Env):
     """The env of a family of several embodiments: `members[g]` (`PaddedEnv`s over the same
     common spaces, horizon and discount) plays the tasks of group g. It has the Env facts but
-    steps nothing itself; see the module docstring."""
+    steps nothing itself; see the module docstring. Continuous actions, no closed-form optimum."""
 
-    members: tuple[PaddedEnv, ...]
+    members: tuple[PaddedEnv, ...] = dataclasses.field()  # required: `field()`, or it would default to `Env`'s None
 
     def __post_init__(self):
         first = self.members[0]
@@ -131,7 +132,7 @@ class Group(NamedTuple):
 
 def embodiment_groups(env: Env, family: TaskFamily) -> tuple[Group, ...]:
     """The non-empty embodiment groups of `family` under `env` (one group for an ordinary env)."""
-    members = getattr(env, "members", None)
+    members = env.members
     if members is None:
         return (Group(0, env, 0, family.n_tasks),)
     if family.groups is None or len(family.groups) != len(members):

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from gensp_jax.tasks.base import TaskFamily, make_family, nearest_task
+from gensp_jax.tasks.base import Env, TaskFamily, make_family, nearest_task
 
 
 @struct.dataclass
@@ -34,8 +34,9 @@ class LinearParams:
 
 
 @dataclasses.dataclass(frozen=True)
-class LinearGaussianEnv:
-    """Fixed-horizon linear-Gaussian regulation; state is x `[n]`, fully observed."""
+class LinearGaussianEnv(Env):
+    """Fixed-horizon linear-Gaussian regulation; state is x `[n]`, fully observed. Continuous
+    actions, one embodiment; its optimum is `oracles.lqr`'s (no `optimal_return` here)."""
 
     obs_dim: int
     act_dim: int

@@ -20,7 +20,7 @@ class TrainState:
     params: the policy's (flax) params; opt_state: optax state; key: `[2]` uint32 PRNG key;
     step: `[]` int32 updates done; aux: algorithm state beside the params that acting needs
     (PPO's observation-normalizer statistics), or None; rollout: the environments' state
-    carried from one update to the next (PPO with `unroll_length`: `ppo.RolloutCarry`), or None.
+    carried from one update to the next (PPO with `unroll_length`: `ppo.collect.RolloutCarry`), or None.
     """
 
     params: Any
@@ -35,13 +35,17 @@ class Trainer(NamedTuple):
     """`init(key, family) -> TrainState`; `update(state, family) -> (state, metrics dict)`;
     `act(state, obs [obs_dim], task_id [], descriptor [C]) -> action`: the deterministic policy
     that evaluation and deployment run (the mean action of a Gaussian, the argmax of logits).
-    `act` reads only `state.params` and `state.aux`. `parts`: what `make_population` may use to
-    update two populations together (PPO: `ppo.PPOParts`), or None."""
+    `act` reads only `state.params` and `state.aux`.
+    `parts`: the trainer's declared update in two halves, rollout then learning, which
+    `population.make_population` runs for a generalist and its specialists together (one rollout
+    over both populations' lanes, one loop of their minibatch steps): `train.ppo.PPOParts`
+    (named, not imported: `train.ppo` builds on this module) for PPO and BC+RL; None for trainers
+    whose update does not split so (they are updated one population after the other)."""
 
     init: Callable[[jax.Array, TaskFamily], TrainState]
     update: Callable[[TrainState, TaskFamily], tuple[TrainState, dict]]
     act: Callable[..., jax.Array]
-    parts: Any = None
+    parts: Any = None  # a `train.ppo.PPOParts` or None (see above)
 
 
 def policy_state(state: TrainState) -> TrainState:

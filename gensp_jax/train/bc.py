@@ -211,20 +211,40 @@ def bc_nll(apply_out, dist, params, family: TaskFamily, batch_size: int, key) ->
     return jnp.sum(nll * mask) / jnp.maximum(jnp.sum(mask), 1.0)
 
 
+def bc_distribution(env: Env):
+    """(action distribution, network output size) of BC on `env`'s action space."""
+    n_actions = env.n_actions
+    return (Categorical(n_actions) if n_actions else Gaussian(env.act_dim)), n_actions or env.act_dim
+
+
+def bc_optimizer(cfg: BCConfig, lr=None, lr_final_fraction=None, max_grad_norm=None):
+    """BC's clipped Adam; the three values may be traced (a sweep group's `SweepValues`)."""
+    pick = lambda v, default: default if v is None else v
+    return make_optimizer(pick(lr, cfg.lr), cfg.lr_schedule, pick(lr_final_fraction, cfg.lr_final_fraction),
+                          cfg.updates, pick(max_grad_norm, cfg.max_grad_norm), cfg.max_consecutive_nonfinite)
+
+
+def bc_step(optimizer, state: TrainState, key, loss, grads):
+    """One optimizer step of BC on (loss, grads); -> (state, BC's metrics)."""
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics = {"loss": loss, "bc_loss": loss, "mean_return": jnp.zeros(()),
+               "grad_norm": optax.tree.norm(grads), "nonfinite": nonfinite_flag(opt_state)}
+    return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
+
+
 def make_bc(cfg: BCConfig, env: Env, policy: PolicyConfig, n_tasks: int, specialist: bool = False) -> Trainer:
     """BC `Trainer`: one Adam step on L_BC per update; the family must carry `data` (Demos)."""
-    n_actions = getattr(env, "n_actions", None)
-    dist = Categorical(n_actions) if n_actions else Gaussian(env.act_dim)
-    net = policy.build(n_actions or env.act_dim, n_tasks, specialist)
-    optimizer = make_optimizer(cfg.lr, cfg.lr_schedule, cfg.lr_final_fraction, cfg.updates,
-                               cfg.max_grad_norm, cfg.max_consecutive_nonfinite)
+    dist, out_dim = bc_distribution(env)
+    net = policy.build(out_dim, n_tasks, specialist)
+    optimizer = bc_optimizer(cfg)
     apply_out = lambda p, obs, tid, desc: net.apply(p["actor"], obs, tid, desc)
 
     def init(key, family: TaskFamily) -> TrainState:
         key_params, key_train = jax.random.split(key)
         obs = jnp.zeros((env.obs_dim,), jnp.float32)
         params = {"actor": net.init(key_params, obs, jnp.zeros((), jnp.int32), family.descriptor[0])}
-        if not n_actions:
+        if not env.n_actions:
             params["log_std"] = jnp.full((env.act_dim,), cfg.init_log_std, jnp.float32)
         return TrainState(params=params, opt_state=optimizer.init(params), key=key_train,
                           step=jnp.zeros((), jnp.int32))
@@ -235,16 +255,36 @@ def make_bc(cfg: BCConfig, env: Env, policy: PolicyConfig, n_tasks: int, special
     def update(state: TrainState, family: TaskFamily):
         key, key_batch = jax.random.split(state.key)
         loss, grads = jax.value_and_grad(loss_fn)(state.params, family, key_batch)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": loss, "bc_loss": loss, "mean_return": jnp.zeros(()),
-                   "grad_norm": optax.tree.norm(grads), "nonfinite": nonfinite_flag(opt_state)}
-        return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
+        return bc_step(optimizer, state, key, loss, grads)
 
     def act(state: TrainState, obs, task_id, descriptor):
         return dist.mode(apply_out(state.params, obs, task_id, descriptor), state.params.get("log_std"))
 
     return Trainer(init=init, update=update, act=act)
+
+
+@struct.dataclass
+class FlatDemos:
+    """A point's demonstrations as flat records: obs `[R, obs_dim]`, action `[R, act_dim]`
+    (int32 `[R]` for discrete actions), task `[R]` int32 (index into the family), mask `[R]`."""
+
+    obs: jax.Array
+    action: jax.Array
+    task: jax.Array
+    mask: jax.Array
+
+
+def flatten_demos(demos: Demos, n_records: int) -> FlatDemos:
+    """Dense per-task `Demos [N, M]` -> the valid records, task-major, padded to `n_records`."""
+    mask = np.asarray(demos.mask) > 0
+    n, m = mask.shape
+    task = np.broadcast_to(np.arange(n)[:, None], (n, m))[mask].astype(np.int32)
+    r = task.shape[0]
+    if r > n_records:
+        raise ConfigError("trainer.demos_total", f"{r} records exceed the padded size {n_records}")
+    pad = lambda x: np.concatenate([x, np.zeros((n_records - r,) + x.shape[1:], x.dtype)])
+    return FlatDemos(obs=pad(np.asarray(demos.obs)[mask]), action=pad(np.asarray(demos.action)[mask]),
+                     task=pad(task), mask=pad(np.ones((r,), np.float32)))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,7 +1,7 @@
 # @package _global_
 # 2-link and 3-link reachers, N=8 (the same family as experiment=reacher_multi), by PPO: its
 # exploration noise gets past the local optima that backpropagation through the arms settles in
-# (RESULTS.md, "several embodiments"). The exploration noise is an output of the network, so the
+# (docs/results.md, "Several embodiments"). The exploration noise is an output of the network, so the
 # generalist's std depends on the arm and target: with one log-std vector shared by all tasks it
 # stopped exploring two 3-link tasks early (3-link group 11.4% below its specialists, 0.75% here).
 defaults:

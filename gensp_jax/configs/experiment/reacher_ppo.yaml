@@ -1,6 +1,6 @@
 # @package _global_
 # MJX 2-link reachers, N=8 (the same family as experiment=reacher), by PPO: its exploration
-# noise gets past the local optima that backpropagation through the arm settles in (RESULTS.md,
+# noise gets past the local optima that backpropagation through the arm settles in (docs/results.md,
 # "the single-embodiment smooth families at N=8").
 defaults:
   - override /family: reacher

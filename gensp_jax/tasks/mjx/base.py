@@ -24,11 +24,15 @@ import dataclasses
 import functools
 import io
 import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
 from gensp_jax.errors import ConfigError
+from gensp_jax.tasks.base import Env, make_family, nearest_task
+from gensp_jax.tasks.linear import FamilySpec
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
@@ -97,13 +101,14 @@ class PhysState:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class MJXEnv:
+class MJXEnv(Env):
     """Base of the smooth MJX families (subclasses: pendulum, cart-pole, reacher).
 
     Static fields: the MJCF file, `frame_skip` physics steps per env step, and the Env facts.
     Subclasses define `overrides(task) -> {mjx.Model field: value}`, `init_qpos_qvel(key, task)`,
     `reward(task, state, ctrl) -> (reward [], terms dict)` and `observe(task, state)`.
-    Hashed by identity (jit's static arguments): build an env once per family.
+    Hashed by identity (jit's static arguments): build an env once per family. Continuous
+    actions, one embodiment, no closed-form optimum (`Env`'s defaults).
     """
 
     xml: str
@@ -218,9 +223,6 @@ def physics_spec(name: str, env, params_fn, names, train_raw, heldout_raw):
     """`FamilySpec` from raw task parameters `[N, C]` / `[M, C]` (descriptor = the raw
     parameters, standardized with the training tasks' statistics) and `params_fn(raw) ->
     params pytree [M, ...]`. Held-out tasks carry the index of their nearest training task."""
-    from gensp_jax.tasks.base import make_family, nearest_task
-    from gensp_jax.tasks.linear import FamilySpec
-
     train = make_family(params_fn(train_raw), train_raw, train_raw, np.arange(len(train_raw)), names)
     held_ids = nearest_task(heldout_raw, train_raw)
     heldout = make_family(params_fn(heldout_raw), heldout_raw, train_raw, held_ids, names)

@@ -29,6 +29,7 @@ import numpy as np
 from flax import struct
 
 from gensp_jax.errors import ConfigError
+from gensp_jax.tasks.base import Env
 from gensp_jax.tasks.mjx.base import (
     check_range, device_arrays, explicit_tasks, host_arrays, physics_spec, sample_tasks,
 )
@@ -43,9 +44,10 @@ class BraxTaskState:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class BraxTaskEnv:
+class BraxTaskEnv(Env):
     """Env contract over a brax env: `reset(key, task)`, `step(key, task, state, action)`,
-    `observe(task, state)`; `override(sys, task) -> sys` gives a task's system."""
+    `observe(task, state)`; `override(sys, task) -> sys` gives a task's system. Continuous
+    actions, one embodiment, no closed-form optimum (`Env`'s defaults)."""
 
     brax_env: Any
     override: Callable[[Any, Any], Any]
@@ -83,7 +85,7 @@ def brax_env(name: str, solver_iterations: int | None = None, ls_iterations: int
     MJX runs both loops as `lax.while_loop`s that stop once the solver has converged. Under vmap
     a while loop runs until its slowest lane is done, so one lane against a joint limit makes
     every lane of the batch iterate: a trained policy that drives some carts to the rail's end
-    slows the whole batch (benchmarks/RESULTS.md). Low caps, as MuJoCo Playground's MJX models
+    slows the whole batch (docs/results.md). Low caps, as MuJoCo Playground's MJX models
     set (1-4 and 4-8), bound that cost; at a cap the solver may stop short of convergence, so the
     contact and limit forces may differ."""
     for field, value in (("solver_iterations", solver_iterations), ("ls_iterations", ls_iterations)):
