@@ -327,7 +327,8 @@ def test_several_embodiments_sweep_end_to_end(tmp_path):
     each point's report (per-arm means, held-out split) as the point trained alone gives it."""
     tiny = ["experiment=reacher_multi", "family.n_tasks=4", "family.n_heldout=2", "family.horizon=5",
             "family.frame_skip=1", "trainer.updates=2", "run.chunk_updates=2", "budget.episodes_per_task=2",
-            "eval.episodes=4", "run.plots=false", "run.progress=false", "run.program_cache=null"]
+            "eval.episodes=4", "run.plots=false", "run.progress=false", "run.program_cache=null",
+            "trainer=ppo", "trainer.minibatches=2", "~trainer.window"]  # PPO: the quicker compile
     sweep_dir = str(tmp_path / "multi")
     lines = []
     summary = sweep.run_sweep(sweep_dir, tiny + ["seed=0,1"], log=lines.append, report=False)
