@@ -148,13 +148,20 @@ def oracle_values(spec, family: TaskFamily, J_lqr=None):
     return kind, (jax.vmap(spec.env.optimal_return)(family.params) if kind == "exact" else None)
 
 
-def oracle_expert(spec, family: TaskFamily):
-    """(policy_fn, per-task params, name) of the exact expert of a family, for demonstrations:
-    the Riccati-optimal policy of linear families, the env's `optimal_action` (bandits)."""
+def expert_name(spec) -> str:
+    """The family's exact expert for demonstrations: the Riccati-optimal policy of linear
+    families, the env's `optimal_action` (bandits); `ConfigError` where there is none."""
     if oracle_kind(spec) == "lqr":
-        return riccati_policy_fn, riccati_gains(spec.env, family), "riccati"
+        return "riccati"
     if spec.env.optimal_action is not None:
-        best = jax.vmap(spec.env.optimal_action)(family.params)
-        return (lambda a, obs, tid, desc, t: a), best, "optimal_action"
+        return "optimal_action"
     raise ConfigError("trainer.expert_run", f"{spec.name} has no exact expert; name a finished run whose "
                      "trained specialists record the demonstrations (or give trainer.dataset)")
+
+
+def oracle_expert(spec, family: TaskFamily):
+    """(policy_fn, per-task params, name) of the family's exact expert (`expert_name`) on `family`."""
+    name = expert_name(spec)
+    if name == "riccati":
+        return riccati_policy_fn, riccati_gains(spec.env, family), name
+    return (lambda a, obs, tid, desc, t: a), jax.vmap(spec.env.optimal_action)(family.params), name

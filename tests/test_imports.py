@@ -350,28 +350,19 @@ def graph():
     return build_graph()
 
 
-def test_no_import_circles(graph):
-    _, _, edges = graph
-    problems = cycles(edges)
-    assert not problems, _report(problems, "import circle(s)")
+RULES = {  # rule -> (what it reads of the graph, what a violation is called)
+    "circles": (lambda g: cycles(g[2]), "import circle(s)"),
+    "upward": (lambda g: upward(g[2]), "upward import(s) (see LAYERS)"),
+    "layers": (lambda g: unlayered(g[0]), "module(s) without a layer"),
+    "function_level": (lambda g: deferred(g[1]), "function-level import(s) (see DEFERRED_IMPORTS)"),
+}
 
 
-def test_no_upward_imports(graph):
-    _, _, edges = graph
-    problems = upward(edges)
-    assert not problems, _report(problems, "upward import(s) (see LAYERS)")
-
-
-def test_every_module_has_a_layer(graph):
-    modules, _, _ = graph
-    problems = unlayered(modules)
-    assert not problems, _report(problems, "module(s) without a layer")
-
-
-def test_function_level_imports_only_for_deferred_dependencies(graph):
-    _, imports, _ = graph
-    problems = deferred(imports)
-    assert not problems, _report(problems, "function-level import(s)")
+@pytest.mark.parametrize("rule", RULES)
+def test_the_package_keeps_the_import_rules(graph, rule):
+    check, what = RULES[rule]
+    problems = check(graph)
+    assert not problems, _report(problems, what)
 
 
 def test_deferred_imports_are_third_party():

@@ -73,7 +73,7 @@ def test_keys_separate_context_name_and_shapes(tmp_path):
     assert ProgramCache(d, {"lr": 0.1}).key("step", args) == cache.key("step", args)  # stable
 
 
-def test_broken_entry_falls_back_to_tracing(tmp_path):
+def test_broken_entry_falls_back_to_tracing_and_heals(tmp_path):
     reference = run_twice(compile_plain(step, (fresh_state(), XS)))
     cache = ProgramCache(str(tmp_path), {})
     cache.compile("step", step, (fresh_state(), XS))
@@ -81,8 +81,9 @@ def test_broken_entry_falls_back_to_tracing(tmp_path):
     with open(path, "wb") as f:
         f.write(b"not a serialized export")
     program = ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS))
-    assert program.status.startswith("error: ")
+    assert program.status == "miss"  # a damaged entry is traced again and written anew
     assert leaves_equal(run_twice(program), reference)
+    assert ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS)).status == "hit"
     # A missing .json beside a .bin is a miss, not an error.
     os.remove(path[:-4] + ".json")
     assert ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS)).status == "miss"
@@ -142,9 +143,10 @@ def test_planted_entries_never_run_code(tmp_path):
     with open(base + ".json", "w") as f:
         json.dump(entry, f)
     program = ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS))
-    assert program.status.startswith("error: ") and "untrusted type" in program.status
+    assert program.status == "miss"  # refused like a damaged entry, and written anew
     assert leaves_equal(run_twice(program), reference)
     assert not marker.exists()
+    assert ProgramCache(str(tmp_path), {}).compile("step", step, (fresh_state(), XS)).status == "hit"
 
 
 def test_tree_json_round_trip_of_train_states(scalar_spec):

@@ -131,7 +131,7 @@ def attach_group_demos(cfgs, specs) -> list:
         return bc.record_expert(spec0.env, policy_fn, params, family, e_max, key)
 
     obs, actions = jax.device_get(jax.jit(jax.vmap(one))(families, keys))
-    expert = ev.oracle_expert(spec0, spec0.train)[2]
+    expert = ev.expert_name(spec0)
     out = []
     for i, (c, s, n_i) in enumerate(zip(cfgs, specs, counts)):
         n, m = s.train.n_tasks, max(n_i)

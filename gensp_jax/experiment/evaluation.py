@@ -57,10 +57,9 @@ def _point_families(exps, split: str):
     """(training families, `split`'s families, real training tasks) stacked over the points,
     padded to the largest N of each."""
     pad = lambda fams: sv.stack([sv.pad_family(f.replace(data=None), max(g.n_tasks for g in fams)) for f in fams])
-    trains = [e.spec.train for e in exps]
-    fams = [split_family(e, split) for e in exps]
-    return pad(trains), (pad(trains) if split == "train" else pad(fams)), np.array([f.n_tasks for f in trains],
-                                                                                  np.int32)
+    train = pad([e.spec.train for e in exps])
+    family = train if split == "train" else pad([split_family(e, split) for e in exps])
+    return train, family, np.array([e.spec.train.n_tasks for e in exps], np.int32)
 
 
 def evaluation_program(exps, state, split: str = "train", episodes: int | None = None):

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -191,19 +192,20 @@ def single_program(exp: Experiment, point: Point) -> Program:
     family = layout.put(exp.train_family)  # replicated on every device of the mesh
     programs = program_cache(exp)
     chunk_fn = make_chunk(exp.trainer, cfg.run.chunk_updates, finite=member_finite)
+    abstract = functools.cache(exp.abstract_state)  # traced once, for the init, the chunk and a restore
 
     def fresh():
         key = layout.put(jax.random.PRNGKey(cfg.seed))
         if programs is None:
-            return layout.jit_init(exp.trainer.init, exp.abstract_state())(key, family)
+            return layout.jit_init(exp.trainer.init, abstract())(key, family)
         return programs.compile("init", exp.trainer.init, (key, family))(key, family)  # a rerun skips tracing
 
     def compile_chunk(state):
         if programs is None:
-            return layout.jit_chunk(chunk_fn, exp.abstract_state()).lower(state, family).compile()
+            return layout.jit_chunk(chunk_fn, abstract()).lower(state, family).compile()
         return programs.compile(f"chunk/{cfg.run.chunk_updates}", chunk_fn, (state, family), donate_argnums=(0,))
 
-    return Program(fresh, lambda: layout.abstract(exp.abstract_state()), compile_chunk, (family,), point.config,
+    return Program(fresh, lambda: layout.abstract(abstract()), compile_chunk, (family,), point.config,
                    status=lambda chunk: "off" if programs is None else chunk.status)
 
 
@@ -372,7 +374,7 @@ def _write_point(point: Point, exp: Experiment, state, step: int, reports: dict,
                  plotter, log, sweep: dict | None) -> dict:
     """A finished point's run directory: its own checkpoint (a group's point), reports, plots."""
     if not sharding.is_primary():
-        return {**reports["train"], "status": "finished", "step": step}
+        return {**reports["train"], "status": "finished", "step": step, "timing": timing}
     if not single:
         ckpt = Checkpointer(point.run_dir, keep=exp.cfg.run.keep_checkpoints)
         ckpt.save(step, state, point.config)

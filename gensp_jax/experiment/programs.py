@@ -30,11 +30,12 @@ import importlib.metadata
 import json
 import os
 import sys
-import tempfile
 from typing import Any, Callable, Sequence
 
 import jax
-from jax._src.tree_util import default_registry  # the registry jax.tree.flatten uses
+from jax.tree_util import default_registry  # the registry jax.tree.flatten uses
+
+from gensp_jax.experiment.rundir import write_files
 
 PACKAGE_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 _VERSIONED = ("jax", "jaxlib", "flax", "optax", "numpy", "mujoco", "mujoco-mjx", "brax")
@@ -233,25 +234,23 @@ class ProgramCache:
 
     @staticmethod
     def _read(path: str):
+        """The entry at `path`, or None (a miss, rewritten by the caller) where it is absent,
+        damaged or names a type outside the trusted packages."""
         try:
             with open(path + ".bin", "rb") as f:
                 blob = f.read()
             with open(path + ".json") as f:
                 out = json.load(f)
-        except OSError:
+            return (jax.export.deserialize(bytearray(blob)),
+                    (tree_from_json(out["tree"]), _shapes_from_json(out["leaves"])))
+        except Exception:  # noqa: BLE001 - whatever fails to parse is a damaged entry: a miss
             return None
-        return jax.export.deserialize(bytearray(blob)), (tree_from_json(out["tree"]), _shapes_from_json(out["leaves"]))
 
     def _write(self, path: str, exported, out_tree) -> None:
-        os.makedirs(self.directory, exist_ok=True)
         tree, shapes = out_tree
         structure = json.dumps({"tree": tree_to_json(tree), "leaves": _shapes_to_json(shapes)}).encode()
-        # .json first, .bin last, each by an atomic rename: a reader sees both or no .bin.
-        for suffix, data in ((".json", structure), (".bin", exported.serialize())):
-            fd, tmp = tempfile.mkstemp(dir=self.directory, suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path + suffix)
+        name = os.path.basename(path)  # .json first, .bin last: a reader sees both or no .bin
+        write_files(self.directory, {name + ".json": structure, name + ".bin": exported.serialize()})
 
     def _evict(self, keep: str) -> None:
         """Remove the least recently used entries (by their .bin's mtime) until the rest hold at
