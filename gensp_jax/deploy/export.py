@@ -176,11 +176,6 @@ def onnx_bytes(model, metadata: dict) -> bytes:
     return model.SerializeToString()
 
 
-def write_onnx(model, path: str, metadata: dict, force: bool = True) -> None:
-    """`model` with `metadata` to `path`, atomically (temp file + rename)."""
-    write_files(os.path.dirname(path) or ".", {os.path.basename(path): onnx_bytes(model, metadata)}, overwrite=force)
-
-
 def opset_range() -> tuple[int, int | None]:
     """(lowest, highest) ONNX opset `--opset` accepts: MIN_OPSET (jax2onnx 0.17.1) and the
     installed onnx package's newest (None when onnx is not installed)."""
