@@ -148,7 +148,7 @@ def learn_together(gen: Learner, spec: Learner, gen_state: TrainState, spec_stat
             carry_s, stats_s = step_spec(carry[1], x[2], x[3], singles, in_s.alpha)
             return (carry_g, carry_s), (stats_g, stats_s)
 
-        return jax.lax.scan(step, carry, (batches_g, mb_g, lead(batches_s, 1), lead(mb_s, 1)), unroll=gen.unroll)
+        return jax.lax.scan(step, carry, (batches_g, mb_g, lead(batches_s, 1), lead(mb_s, 1)))
 
     init = ((gen_state.params, gen_state.opt_state), (spec_state.params, spec_state.opt_state))
     ((params_g, opt_g), (params_s, opt_s)), (stats_g, stats_s) = jax.lax.scan(

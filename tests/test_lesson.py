@@ -167,11 +167,15 @@ def test_care_series_around_zero_as_printed():
 
 
 def test_care_series_error_over_the_plot_range():
-    """On the Plot's range a in [-0.5, 0.5]: the order-2 series (`kSeries`) is within 2.44e-4 of
-    k(a), the first-order expansion (the comment's `kGen`) within 3.93e-2, both worst at |a| = 0.5."""
+    """On the Plot's range a in [-0.5, 0.5]: the order-2 series (`kSeries`) and the first-order
+    expansion (the comment's `kGen`) are worst at |a| = 0.5, by the closed form's remainders
+    there (float64): |sqrt(a^2 + 10) - sqrt(10) - a^2 / (2 sqrt(10))| (~2.44e-4) and
+    |sqrt(a^2 + 10) - sqrt(10)| (~3.93e-2)."""
     a = np.linspace(-0.5, 0.5, 101)
     exact = np.asarray(lqr.care_scalar_gain(a))
-    for order, worst in ((2, 2.44e-4), (1, 3.93e-2)):
+    root = math.sqrt(0.25 + 10)
+    remainders = {2: abs(root - math.sqrt(10) - 0.25 / (2 * math.sqrt(10))), 1: abs(root - math.sqrt(10))}
+    for order, worst in remainders.items():
         coefs = lqr.care_scalar_series_coefficients(0.0, order)
         err = np.abs(np.asarray(lqr.series_gain(coefs, a, 0.0)) - exact)
         assert abs(err.max() - worst) < 0.005 * worst + 2e-6, (order, err.max())

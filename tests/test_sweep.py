@@ -239,6 +239,10 @@ def test_plan_splits_only_on_static_facts(tmp_path):
     # Several embodiments: their points are vmapped like any others (numbers: the two tests at the end).
     pts = sweep.make_points(str(tmp_path), ["experiment=reacher_multi", "family.n_tasks=4", "seed=0,1"])
     assert [g.kind for g in sweep.plan(pts)] == ["vmap"]
+    # ...but not flat BC, which has one specialist trainer and no action masks.
+    pts = sweep.make_points(str(tmp_path), ["experiment=reacher_multi", "family.n_tasks=4", "trainer=bc",
+                                            "policy=descriptor_mlp", "~trainer.window", "seed=0,1"])
+    assert [g.kind for g in sweep.plan(pts)] == ["vmap"]
 
 
 def test_grid_follows_hydra_order():

@@ -139,9 +139,11 @@ def make_points(sweep_dir: str, overrides: Sequence[str]) -> list[Point]:
 # ----------------------------------------------------------------------------- plan
 
 
-def flat_bc_applies(cfg: ExperimentConfig) -> bool:
-    """Full-batch BC whose network shapes do not depend on N (descriptor or no context)."""
-    return cfg.trainer_name == "bc" and cfg.trainer.batch_size == 0 and not cfg.policy.shapes_depend_on_n()
+def flat_bc_applies(cfg: ExperimentConfig, spec) -> bool:
+    """Full-batch BC of one embodiment whose network shapes do not depend on N (descriptor or no
+    context): `population.make_flat_bc` has one specialist trainer and no action masks."""
+    return (cfg.trainer_name == "bc" and cfg.trainer.batch_size == 0 and not cfg.policy.shapes_depend_on_n()
+            and spec.train.groups is None)
 
 
 def demo_records(cfg: ExperimentConfig, spec) -> tuple[int, int]:
@@ -170,7 +172,7 @@ def signature(point: Point) -> tuple[dict, dict]:
         if key in trainer:
             traced[f"trainer.{key}"] = trainer.pop(key)
     spec = build_family(cfg)
-    flat = flat_bc_applies(cfg)
+    flat = flat_bc_applies(cfg, spec)
     static = {**ident, "env": repr(spec.env), "family_name": cfg.family,
               "chunk_updates": cfg.run.chunk_updates, "eval": dataclasses.asdict(cfg.eval),
               "path": "flat_bc" if flat else "vmap",

@@ -54,8 +54,7 @@ def linear_baselines(spec: FamilySpec, family=None, series_order: int = 2, n_tra
         out["grid_search"] = jax.vmap(lambda t: lqr.grid_search_gain(t, g, H, ks)[1])(fam.params)
         a = fam.params.A[:, 0, 0]
         a_train = spec.train.params.A[:, 0, 0]
-        a0 = (jnp.mean(a_train) if n_train is None else
-              jnp.sum(jnp.where(jnp.arange(a_train.shape[0]) < n_train, a_train, 0.0)) / n_train)
+        a0 = jnp.mean(a_train, where=None if n_train is None else jnp.arange(a_train.shape[0]) < n_train)
         p0 = spec.train[0]
 
         def task_of(a_):

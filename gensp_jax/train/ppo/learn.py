@@ -49,7 +49,7 @@ class Learner:
     head penalty is weighed by `head_penalty_coef`);
     `finish(state, collected, inputs, keys, params, opt_state, stats [E, M]) -> (state, metrics)`.
     `bc`: the BC+RL term (`bc.BCTerm`) or None; `shard`: `sharding.LaneSharding` of each
-    minibatch's samples; `unroll`: the minibatch scan's (`lax.scan`)."""
+    minibatch's samples."""
 
     cfg: PPOConfig
     apply: Callable
@@ -61,7 +61,6 @@ class Learner:
     head_penalty_coef: float = 0.0
     bc: Any = None
     shard: Any = no_sharding
-    unroll: int = 1
 
     @property
     def n_samples(self) -> int:
@@ -75,7 +74,7 @@ class Learner:
         def epoch(carry, key_epoch):
             batches, keys_mb = self.epoch_batches(inputs, key_epoch)
             step = lambda c, x: self.minibatch(c, x[0], x[1], family, inputs.alpha)
-            return jax.lax.scan(step, carry, (batches, keys_mb), unroll=self.unroll)
+            return jax.lax.scan(step, carry, (batches, keys_mb))
 
         (params, opt_state), stats = jax.lax.scan(epoch, (state.params, state.opt_state), inputs.epoch_keys)
         return self.finish(state, collected, inputs, keys, params, opt_state, stats)
