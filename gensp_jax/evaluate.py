@@ -102,6 +102,19 @@ def summarize(J: np.ndarray, stderr: np.ndarray, weights: np.ndarray, oracle_J: 
     }
 
 
+def paired_gain(D: np.ndarray, weights) -> dict:
+    """What one policy gains over another from their returns' paired differences `D [N, E]`
+    (the same episodes: common random numbers): per task the mean and its standard error, the
+    rho-weighted mean with its standard error, and the tasks where the gain is more than two
+    standard errors from 0 either way."""
+    D, w = np.asarray(D, np.float64), np.asarray(weights, np.float64)
+    mean, se = D.mean(1), D.std(1, ddof=1) / np.sqrt(D.shape[1])
+    return {"per_task": [{"task": i, "gain": float(m), "stderr": float(s)} for i, (m, s) in enumerate(zip(mean, se))],
+            "mean": float(w @ mean), "mean_stderr": float(np.sqrt(np.sum((w * se) ** 2))),
+            "tasks_better": [int(i) for i in np.flatnonzero(mean > 2 * se)],
+            "tasks_worse": [int(i) for i in np.flatnonzero(mean < -2 * se)]}
+
+
 def decomposition(weights, oracle_J, J_spec, J_gen) -> dict:
     """Problem 1: R(gen) = [J*_spec - sum rho J_i(spec)] + [sum rho (J_i(spec) - J_i(gen))]."""
     w = np.asarray(weights, np.float64)

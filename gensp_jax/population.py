@@ -30,14 +30,18 @@ from gensp_jax.train.ppo import Collector, Learner, PPOParts, Rollout, split_key
 from gensp_jax.train.rollout import lane_groups
 
 POPULATIONS = ("generalist", "specialists")
+DR_KEY = 0x0D2  # folded into a run's init key for the domain-randomization generalist's
 
 
 @struct.dataclass
 class PopulationState:
-    """generalist: a `TrainState`; specialists: a `TrainState` whose leaves lead with `[N]`."""
+    """generalist: a `TrainState`; specialists: a `TrainState` whose leaves lead with `[N]`;
+    dr_generalist: the domain-randomization generalist's `TrainState` (`populations.dr_generalist`)
+    or None."""
 
     generalist: TrainState
     specialists: TrainState
+    dr_generalist: TrainState | None = None
 
 
 def vmap_trainer(trainer: Trainer, spmd_axis_name: str | None = None) -> Trainer:
@@ -49,7 +53,8 @@ def vmap_trainer(trainer: Trainer, spmd_axis_name: str | None = None) -> Trainer
     return Trainer(init=vmap(trainer.init), update=vmap(trainer.update), act=trainer.act)
 
 
-def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None = None) -> Trainer:
+def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None = None,
+                    dr_generalist: Trainer | None = None) -> Trainer:
     """One `Trainer` over a `PopulationState`: both populations advance one update per call.
 
     `init(key, family)` splits the key into the generalist's and N specialists' keys (every leaf
@@ -59,6 +64,10 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
     embodiment (`tasks.embodiment`): each group's specialists are that trainer vmapped over the
     group's tasks, all groups in the same program, their states stacked on one `[N]` axis.
     spmd_axis_name: see `vmap_trainer`.
+    dr_generalist: a third member (the domain-randomization generalist: a generalist's trainer on
+    a `tasks.randomized.RandomizedEnv`), updated on the same family after the two (metrics
+    `"dr_generalist"`); its key is folded from the init key, so the two populations' states are
+    those of a run without it.
     Trainers that declare their update's halves (`Trainer.parts`) update both populations
     together (`update_together`) where that applies: one embodiment, one device.
     """
@@ -77,8 +86,10 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
         keys_spec = jax.random.split(key_spec, family.n_tasks)
         singles = family.singletons()
         spec = concat_groups([t.init(keys_spec[a:b], task_slice(singles, a, b)) for t, a, b in groups(family)])
+        dr = None if dr_generalist is None else dr_generalist.init(jax.random.fold_in(key, DR_KEY), family)
         # Strongly typed, as a restored checkpoint is: a resumed run has the same jit signature.
-        return strong_types(PopulationState(generalist=generalist.init(key_gen, family), specialists=spec))
+        return strong_types(PopulationState(generalist=generalist.init(key_gen, family), specialists=spec,
+                                            dr_generalist=dr))
 
     def update(state: PopulationState, family: TaskFamily):
         together = None
@@ -93,8 +104,11 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
             parts = [t.update(task_slice(state.specialists, a, b), task_slice(singles, a, b))
                      for t, a, b in groups(family)]
             spec, spec_metrics = concat_groups([p[0] for p in parts]), concat_groups([p[1] for p in parts])
-        return (PopulationState(generalist=gen, specialists=spec),
-                {"generalist": gen_metrics, "specialists": spec_metrics})
+        metrics = {"generalist": gen_metrics, "specialists": spec_metrics}
+        dr = state.dr_generalist
+        if dr_generalist is not None:
+            dr, metrics["dr_generalist"] = dr_generalist.update(dr, family)
+        return PopulationState(generalist=gen, specialists=spec, dr_generalist=dr), metrics
 
     def act(state: PopulationState, obs, task_id, descriptor):
         return generalist.act(state.generalist, obs, task_id, descriptor)
@@ -275,11 +289,13 @@ def _all_finite(tree) -> jax.Array:
 
 
 def member_finite(state: PopulationState) -> dict:
-    """`{"generalist": [] bool, "specialists": [N] bool}`: whose train state (less the carried
+    """`{"generalist": [] bool, "specialists": [N] bool}` (and `"dr_generalist": [] bool`): whose train state (less the carried
     rollout's env states, which may hold anything after a termination) is free of NaN and inf."""
     state = without_rollout(state)
-    return {"generalist": _all_finite(state.generalist),
-            "specialists": jax.vmap(_all_finite)(state.specialists)}
+    out = {"generalist": _all_finite(state.generalist), "specialists": jax.vmap(_all_finite)(state.specialists)}
+    if state.dr_generalist is not None:
+        out["dr_generalist"] = _all_finite(state.dr_generalist)
+    return out
 
 
 def make_chunk(trainer: Trainer, length: int, finite=None):

@@ -153,22 +153,30 @@ class Layout:
         return LaneSharding(self.mesh, (EPISODE_AXIS,))
 
     def state_shardings(self, abstract_state):
-        """`NamedSharding`s of a `PopulationState` (or its `eval_shape`): the generalist
+        """`NamedSharding`s of a `PopulationState` (or its `eval_shape`): the generalists
         replicated, every specialist leaf split along its leading `[N]` over `tasks`. A carried
         rollout (PPO's `trainer.unroll_length`: env states and per-lane records) is split by
         lanes as the collector plays them: the generalist's `[L, ...]` over every device, the
         specialists' `[N, L, ...]` also over `episodes`; a lane count that does not divide
         those devices (a group of a several-embodiment family) leaves its lanes whole."""
         tasks = NamedSharding(self.mesh, P(TASK_AXIS))
-        gen, spec = abstract_state.generalist, abstract_state.specialists
-        gen_sh = jax.tree.map(lambda _: self.replicated, gen)
+        spec = abstract_state.specialists
         spec_sh = jax.tree.map(lambda x: tasks if np.ndim(x) else self.replicated, spec)
-        if gen.rollout is not None:
-            gen_sh = gen_sh.replace(rollout=jax.tree.map(lambda x: self.lanes_split(x, (), AXES), gen.rollout))
         if spec.rollout is not None:
             spec_sh = spec_sh.replace(rollout=jax.tree.map(
                 lambda x: self.lanes_split(x, (TASK_AXIS,), (EPISODE_AXIS,)), spec.rollout))
-        return abstract_state.replace(generalist=gen_sh, specialists=spec_sh)
+        dr = abstract_state.dr_generalist
+        return abstract_state.replace(generalist=self.generalist_shardings(abstract_state.generalist),
+                                      specialists=spec_sh,
+                                      dr_generalist=None if dr is None else self.generalist_shardings(dr))
+
+    def generalist_shardings(self, state):
+        """A generalist's state (the contextual or the domain-randomization one) replicated, its
+        carried rollout's lanes over every device."""
+        out = jax.tree.map(lambda _: self.replicated, state)
+        if state.rollout is not None:
+            out = out.replace(rollout=jax.tree.map(lambda x: self.lanes_split(x, (), AXES), state.rollout))
+        return out
 
     def lanes_split(self, x, lead: tuple, lane_axes: tuple) -> NamedSharding:
         """`x`'s leading dims split over the mesh axes `lead`, then its lanes (the next dim) over

@@ -18,6 +18,7 @@ from gensp_jax.evaluate import task_returns
 from gensp_jax.policies.networks import PolicyConfig
 from gensp_jax.population import make_chunk, make_population
 from gensp_jax.tasks import FAMILIES
+from gensp_jax.tasks.mjx.mjcf import MJCFEnv
 from gensp_jax.tasks.base import Env, make_family
 from gensp_jax.tasks.mjx.brax_adapter import BraxTaskEnv
 from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv, embodiment_groups
@@ -104,8 +105,9 @@ def test_every_env_declares_its_capabilities():
     assert Env in BraxTaskEnv.__mro__
     assert (BraxTaskEnv.n_actions, BraxTaskEnv.members, BraxTaskEnv.optimal_return, BraxTaskEnv.optimal_action) == \
         (None,) * 4
+    assert Env in MJCFEnv.__mro__ and MJCFEnv.members is None and MJCFEnv.n_actions is None
     for name, build in FAMILIES.items():
-        if name in ("hopper", "inverted_pendulum"):
+        if name in ("hopper", "inverted_pendulum", "mjcf", "playground"):  # by class; they need a model
             continue
         spec = build()
         env, task = spec.env, spec.train[0]

@@ -243,7 +243,7 @@ def test_every_policy_config_acts(name, tmp_path):
 
 
 BAD = [
-    (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, pendulum, reacher, reacher_multi, scalar_linear"),
+    (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, mjcf, pendulum, playground, python, reacher, reacher_multi, scalar_linear"),
     (["policy=nope"], "policy: unknown 'nope'"),
     (["trainer=nope"], "trainer: unknown 'nope'"),
     (["family.n_tasks=0"], "family.n_tasks: must be a positive integer"),

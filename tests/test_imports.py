@@ -69,6 +69,12 @@ DEFERRED_IMPORTS = {
     "jax2onnx": "optional (the export extra, installed --no-deps), ~0.6 s; only gensp-export --format onnx",
     "onnx": "optional (the export extra); only ONNX export, and its absence is reported, not fatal",
     "onnxruntime": "optional (the export extra), ~0.05 s; only the ONNX parity check",
+    "mujoco_playground": "optional (the playground extra), ~2-3 s; only family=playground",
+}
+# Modules allowed to import by name at run time, each with why: what they import is a user's
+# module, which no check of this package's source could see.
+DYNAMIC_IMPORTS = {
+    "gensp_jax/tasks/registry.py": "a user's family builder, `family._target_=module:function`",
 }
 
 FUNCTION_KINDS = (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)
@@ -319,6 +325,8 @@ def deferred(imports: list[Import], package: str = PACKAGE, allowed=DEFERRED_IMP
     out = []
     for imp in imports:
         if imp.names == ("<dynamic>",):
+            if os.path.relpath(imp.path, os.path.dirname(PACKAGE_DIR)) in DYNAMIC_IMPORTS:
+                continue
             out.append(f"{imp.path}:{imp.line}: dynamic import `{imp.text}`: import at the top instead "
                        "(this test cannot see what it imports)")
             continue

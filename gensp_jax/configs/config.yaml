@@ -18,6 +18,10 @@ budget:
   episodes_per_task: 32       # matched_per_task: each specialist and the generalist per task
   episodes_per_update: null   # matched_total: the generalist's total, split over the N tasks
 
+populations:
+  dr_generalist: false        # also train the domain-randomization generalist (context none, a task
+                              # drawn per episode from family.train_distribution: uniform | tasks)
+
 run:
   chunk_updates: 20           # updates per jitted chunk (one host round-trip each)
   checkpoint_every_chunks: 5

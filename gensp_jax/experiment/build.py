@@ -17,17 +17,20 @@ from gensp_jax import sweep_vmap as sv
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import memory
 from gensp_jax.experiment.checkpoint import Checkpointer
-from gensp_jax.experiment.config import ExperimentConfig, family_n_tasks, lane_steps, validate
+from gensp_jax.experiment.config import ExperimentConfig, lane_steps, validate
 from gensp_jax.experiment.programs import ProgramCache
 from gensp_jax.experiment.rundir import read_config
 from gensp_jax.oracles import is_linear
 from gensp_jax.population import make_population
-from gensp_jax.tasks import FAMILIES, FamilySpec, TaskFamily
+from gensp_jax.tasks import FamilySpec, TaskFamily, family_builder
+from gensp_jax.tasks.randomized import randomized, training_tasks_sampler
+from gensp_jax.tasks.registry import is_ours
 from gensp_jax.train import bc, ppo
 from gensp_jax.train.base import Trainer, policy_state
 from gensp_jax.train.diffrollout import make_diffrollout
 
 DEMO_TRAINERS = ("bc", "bc_rl")
+EXTERNAL_FAMILIES = ("mjcf", "playground")  # built from files or packages outside this package
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +47,7 @@ class Experiment:
     trainer: Trainer      # both populations, one update per call
     demos_meta: dict | None = None
     layout: sharding.Layout | None = None  # the device mesh and the state's shardings on it
+    dr_generalist: Trainer | None = None   # the domain-randomization generalist (populations.dr_generalist)
 
     @property
     def specialist(self) -> Trainer:
@@ -79,6 +83,31 @@ def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
                            shard_lanes=lanes_spec) for m in members))
     return (bc.make_bc(cfg.trainer, env, cfg.policy, n),
             tuple(bc.make_bc(cfg.trainer, m, cfg.policy, n, True) for m in members))
+
+
+def build_dr_generalist(cfg: ExperimentConfig, spec: FamilySpec, layout: sharding.Layout | None = None):
+    """The domain-randomization generalist's trainer (`populations.dr_generalist`): the
+    generalist's algorithm and budget, context `none`, each episode on a task drawn from
+    `family.train_distribution`; None when not asked for."""
+    if not cfg.populations.dr_generalist:
+        return None
+    field = "populations.dr_generalist"
+    if spec.env.members is not None:
+        raise ConfigError(field, f"{spec.name} holds several embodiments; a task distribution over them is "
+                         "no domain randomization")
+    if cfg.trainer_name in DEMO_TRAINERS:
+        raise ConfigError(field, f"{cfg.trainer_name} clones an expert's demonstrations of the N tasks; the "
+                         "domain-randomization generalist trains by interaction: use diffrollout or ppo")
+    if cfg.train_distribution == "uniform":
+        if spec.sample_task is None:
+            raise ConfigError("family.train_distribution", f"{spec.name} declares no continuous task distribution; "
+                             "use tasks (one of the N training tasks per episode)")
+        sample = spec.sample_task
+    else:
+        sample = training_tasks_sampler(spec.train)
+    dr_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, context="none"))
+    gen, _ = build_trainers(dr_cfg, dataclasses.replace(spec, env=randomized(spec.env, sample)), layout)
+    return gen
 
 
 # ----------------------------------------------------------------------------- demonstrations
@@ -177,7 +206,7 @@ def build_family(cfg: ExperimentConfig) -> FamilySpec:
     """The configured family. Its builder raises `ConfigError` for values it alone can judge (a
     reward table of the wrong shape); any other `ValueError` of a builder is about its values."""
     try:
-        return FAMILIES[cfg.family](**cfg.family_kwargs)
+        return family_builder(cfg.family)(**cfg.family_kwargs)
     except ConfigError:
         raise
     except ValueError as e:
@@ -192,7 +221,7 @@ def check_memory(cfg: ExperimentConfig, spec: FamilySpec | None = None, training
     b = cfg.budget
     lanes = b.generalist_episodes + b.n_tasks * b.specialist_episodes
     if spec is None:
-        memory.check_config_sizes(family_n_tasks(cfg.family, cfg.family_kwargs), lanes if training else 0,
+        memory.check_config_sizes(b.n_tasks, lanes if training else 0,
                                   cfg.eval.episodes if training else 0)
     elif training:
         if cfg.trainer_name != "bc":  # BC plays no episodes while it trains
@@ -210,11 +239,12 @@ def build(cfg: ExperimentConfig, for_training: bool = True, demos: bool = True) 
     check_memory(cfg, spec, training=for_training)
     layout = build_layout(cfg, spec)
     gen, specialists = build_trainers(cfg, spec, layout)
+    dr = build_dr_generalist(cfg, spec, layout)
     family, meta = spec.train, None
     if cfg.trainer_name in DEMO_TRAINERS and for_training and demos:
         family, meta = attach_demos(cfg, spec)
-    population = make_population(gen, specialists, spmd_axis_name=sharding.TASK_AXIS)
-    return Experiment(cfg, spec, family, gen, specialists, population, meta, layout)
+    population = make_population(gen, specialists, spmd_axis_name=sharding.TASK_AXIS, dr_generalist=dr)
+    return Experiment(cfg, spec, family, gen, specialists, population, meta, layout, dr)
 
 
 def build_points(cfgs) -> list[Experiment]:
@@ -232,12 +262,13 @@ def build_points(cfgs) -> list[Experiment]:
 def program_cache(exp: Experiment) -> ProgramCache | None:
     """The run's `ProgramCache` (`run.program_cache`), keyed by its config less `run_dir` and the
     host-side `run` settings. None when it is off, the run spans several devices or processes,
-    or its family was registered in `FAMILIES` by code outside this package."""
+    or its family is defined outside this package's code (a user's MJCF file, a Playground env,
+    a registered or `_target_` builder): the key covers this package's source only."""
     path = exp.cfg.run.program_cache
     if not path or jax.process_count() > 1 or (exp.layout is not None and exp.layout.n_devices > 1):
         return None
-    if not FAMILIES[exp.cfg.family].__module__.startswith("gensp_jax."):
-        return None  # a family registered from outside the package: its source is not in the key
+    if not is_ours(family_builder(exp.cfg.family)) or exp.cfg.family in EXTERNAL_FAMILIES:
+        return None
     context = {k: v for k, v in dataclasses.asdict(exp.cfg).items() if k not in ("run_dir", "run")}
     context["chunk_updates"] = exp.cfg.run.chunk_updates  # the rest of `run` is host-side only
     cap = exp.cfg.run.program_cache_max_mb
@@ -269,7 +300,7 @@ def load_experiment(run_dir: str, mesh: dict | None = None, run: dict | None = N
     config["run"] = {**{k: stored[k] for k in STORED_RUN_KEYS if k in stored}, **(run or {})}
     config["run_dir"] = run_dir
     config["mesh"] = dict(mesh or {"devices": 1})
-    return build(validate(config), for_training=False), config
+    return build(validate(config, allow_targets=False), for_training=False), config
 
 
 def restore_state(exp: Experiment, config: dict):

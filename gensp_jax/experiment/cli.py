@@ -126,15 +126,26 @@ def compose(overrides: list[str]):
         if text.startswith("Could not override '"):
             key = text.split("'")[1]
             group = key.split(".")[0]
-            fail(f"{key}: unknown key; the keys of '{group}' are in {CONFIG_DIR}/{group}/*.yaml or config.yaml")
+            extra = " (a key of your own family's builder: +family.KEY=VALUE adds it)" if group == "family" else ""
+            fail(f"{key}: unknown key; the keys of '{group}' are in {CONFIG_DIR}/{group}/*.yaml or config.yaml{extra}")
         fail(text)
+
+
+def with_python_family(args: list[str]) -> list[str]:
+    """`family._target_=module:function` without a `family=` choice starts from the empty family
+    group `python` (not the default family, whose keys the user's builder does not take)."""
+    keys = [a.lstrip("+~").partition("=")[0] for a in args]
+    if "family._target_" in keys and "family" not in keys:
+        return ["family=python"] + args
+    return args
 
 
 @guarded
 def train_main() -> None:
     """`gensp-train experiment=NAME [key=value ...] run_dir=DIR`; with `-m`/`--multirun`,
     Hydra's launcher runs one job per point of the sweep (see `hydra/launcher` for SLURM)."""
-    args = sys.argv[1:]
+    args = with_python_family(sys.argv[1:])
+    sys.argv[1:] = args  # Hydra's multirun reads them from there
     check_group_overrides(args)
     if any(a in ("-m", "--multirun") or a.startswith("hydra/launcher") for a in args):
         import hydra

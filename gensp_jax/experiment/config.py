@@ -14,14 +14,15 @@ from typing import Any, Mapping
 from gensp_jax.errors import ConfigError, bounded, check_finite_tree, check_range, field_range
 from gensp_jax.policies.networks import ACTIVATIONS, CONTEXTS, HEADS, PolicyConfig
 from gensp_jax.sharding import MeshConfig, mesh_config
-from gensp_jax.tasks import FAMILIES, PARAMETER_RANGES, TASK_LISTS
+from gensp_jax.tasks import PARAMETER_RANGES, TASK_LISTS, TRAIN_DISTRIBUTIONS, family_builder
 from gensp_jax.train.bc import BCConfig, BCRLConfig
 from gensp_jax.train.diffrollout import SAMPLINGS, SCHEDULES, DiffRolloutConfig
 from gensp_jax.train.ppo import ADV_NORMS, LOG_STDS, PPOConfig
 
 TRAINERS = {"diffrollout": DiffRolloutConfig, "ppo": PPOConfig, "bc": BCConfig, "bc_rl": BCRLConfig}
 BUDGET_MODES = ("matched_per_task", "matched_total")
-TOP_LEVEL_KEYS = ("name", "seed", "run_dir", "family", "policy", "trainer", "budget", "run", "eval", "mesh", "hydra")
+TOP_LEVEL_KEYS = ("name", "seed", "run_dir", "family", "policy", "trainer", "budget", "populations", "run", "eval",
+                  "mesh", "hydra")
 SPLITS = ("train", "heldout")
 
 
@@ -76,6 +77,17 @@ class EvalConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class PopulationsConfig:
+    """What is trained beside the contextual generalist and the N specialists.
+
+    dr_generalist: the field's usual generalist as a baseline: context `none`, each episode on
+    task parameters drawn from `family.train_distribution`, as many episodes per update as the
+    generalist; evaluated on the same tasks, in the same report."""
+
+    dr_generalist: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     name: str
     seed: int
@@ -89,6 +101,8 @@ class ExperimentConfig:
     run: RunConfig
     eval: EvalConfig
     mesh: MeshConfig = MeshConfig()
+    populations: PopulationsConfig = PopulationsConfig()
+    train_distribution: str = "uniform"
 
 
 def _is_int(v) -> bool:
@@ -153,15 +167,45 @@ def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
     return cls(**kwargs)
 
 
-def _family(values: Mapping) -> tuple[str, dict]:
+def _builder_params(name: str, allow_targets: bool):
+    """The keyword parameters of the family builder `name` names (None: it takes any keyword)."""
+    builder = family_builder(name, allow_targets)
+    params = inspect.signature(builder).parameters
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return None
+    return params
+
+
+def _family(values: Mapping, allow_targets: bool = True) -> tuple[str, dict, str]:
+    """(the family's name or `module:function` target, the builder's keywords, the training
+    distribution of a domain-randomization generalist)."""
     values = dict(values)
-    name = _choice("family.name", values.pop("name", None), tuple(FAMILIES))
-    params = inspect.signature(FAMILIES[name]).parameters
+    target, name = values.pop("_target_", None), values.pop("name", None)
+    if target is not None and name is not None:
+        raise ConfigError("family._target_", f"names a Python family beside family.name={name!r}: give one "
+                          "(gensp-train family._target_=... starts from the empty family group `python`)")
+    if target is not None:
+        if not isinstance(target, str) or ":" not in target:
+            raise ConfigError("family._target_", f"must be 'module:function', got {target!r}")
+        name = target
+    if not isinstance(name, str):
+        raise ConfigError("family.name", "missing; give a family (family=NAME) or family._target_=module:function")
+    params = _builder_params(name, allow_targets)
+    distribution = _choice("family.train_distribution", values.pop("train_distribution", "uniform"),
+                           TRAIN_DISTRIBUTIONS)
+    if params is not None and "n_tasks" not in params and "tasks" not in params:
+        raise ConfigError("family", f"the builder {name!r} takes no n_tasks keyword: a family builder takes n_tasks "
+                          "(the number of training tasks)")
     for key, v in values.items():
-        if key not in params:
+        if params is not None and key not in params:
             raise ConfigError(f"family.{key}", f"unknown key for {name}; allowed: {', '.join(params)}")
-        values[key] = _check_type(f"family.{key}", v, params[key].default)
-        check_finite_tree(f"family.{key}", values[key])
+        default = params[key].default if params is not None else None
+        values[key] = _check_type(f"family.{key}", v, None if default is inspect.Parameter.empty else default)
+        if isinstance(default, tuple) and default and all(isinstance(x, str) for x in default):
+            if not all(isinstance(x, str) for x in values[key]):  # a list of names (mjcf's observe)
+                raise ConfigError(f"family.{key}", f"must be a list of names, got {list(values[key])!r}")
+        else:
+            check_finite_tree(f"family.{key}", values[key])
         if key in PARAMETER_RANGES and values[key] is not None:
             check_range(f"family.{key}", values[key], PARAMETER_RANGES[key])
         if key in TASK_LISTS and values[key] is not None and (not isinstance(values[key], (list, tuple))
@@ -169,13 +213,13 @@ def _family(values: Mapping) -> tuple[str, dict]:
             raise ConfigError(f"family.{key}", f"must be a list of at least one task (null: the default), "
                               f"got {values[key]!r}")
     for key in ("n_tasks", "horizon"):
-        if key in values:
+        if values.get(key) is not None:
             _positive_int(f"family.{key}", values[key])
     gamma = values.get("gamma")
     if gamma is not None and not (0.0 < float(gamma) <= 1.0):
         raise ConfigError("family.gamma", f"must be in (0, 1], got {gamma!r}")
-    _family_consistency(name, params, values)
-    return name, values
+    _family_consistency(name, params or {}, values)
+    return name, values, distribution
 
 
 def _family_consistency(name: str, params, values: Mapping) -> None:
@@ -241,25 +285,33 @@ def _budget(values: Mapping, n_tasks: int) -> Budget:
     return Budget(mode, total, total // n_tasks, n_tasks)
 
 
-def family_n_tasks(name: str, kwargs: Mapping) -> int:
+def family_n_tasks(name: str, kwargs: Mapping, allow_targets: bool = True) -> int:
     """N of a family config without building it (explicit value lists win over n_tasks)."""
     for key in ("a_values", "tasks"):
         if kwargs.get(key) is not None:
             return len(kwargs[key])
-    default = inspect.signature(FAMILIES[name]).parameters["n_tasks"].default
-    return int(kwargs.get("n_tasks", default))
+    if "n_tasks" in kwargs:
+        return int(kwargs["n_tasks"])
+    params = _builder_params(name, allow_targets) or {}
+    default = params["n_tasks"].default if "n_tasks" in params else inspect.Parameter.empty
+    if not _is_int(default):
+        raise ConfigError("family.n_tasks", f"the builder {name!r} has no default n_tasks: give family.n_tasks")
+    return default
 
 
-def validate(cfg: Mapping) -> ExperimentConfig:
-    """The composed config (a plain dict, interpolations resolved) -> `ExperimentConfig`."""
+def validate(cfg: Mapping, allow_targets: bool = True) -> ExperimentConfig:
+    """The composed config (a plain dict, interpolations resolved) -> `ExperimentConfig`.
+    allow_targets=False: a config read from a run directory, whose `family._target_` may only
+    name a registered entry point (`tasks.registry`)."""
     for key in cfg:
         if key not in TOP_LEVEL_KEYS:
             raise ConfigError(str(key), f"unknown key; allowed: {', '.join(TOP_LEVEL_KEYS)}")
     for group in ("family", "policy", "trainer", "budget"):
         if not isinstance(cfg.get(group), Mapping):
             raise ConfigError(group, "missing config group")
-    family, family_kwargs = _family(cfg["family"])
-    n_tasks = family_n_tasks(family, family_kwargs)
+    family, family_kwargs, distribution = _family(cfg["family"], allow_targets)
+    n_tasks = family_n_tasks(family, family_kwargs, allow_targets)
+    populations = _dataclass_from(PopulationsConfig, "populations", cfg.get("populations") or {}, skip=())
     _positive_int("family.n_tasks", n_tasks)
     trainer_name, trainer = _trainer(cfg["trainer"])
     run = _dataclass_from(RunConfig, "run", cfg.get("run", {}), skip=())
@@ -282,7 +334,7 @@ def validate(cfg: Mapping) -> ExperimentConfig:
         name=str(cfg.get("name", "experiment")), seed=seed, run_dir=run_dir, family=family,
         family_kwargs=family_kwargs, policy=_policy(cfg["policy"]), trainer_name=trainer_name,
         trainer=trainer, budget=_budget(cfg["budget"], n_tasks), run=run, eval=evaluation,
-        mesh=mesh_config(cfg.get("mesh") or {}),
+        mesh=mesh_config(cfg.get("mesh") or {}), populations=populations, train_distribution=distribution,
     )
 
 
@@ -292,8 +344,15 @@ RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra", "mesh")
 
 
 def training_identity(cfg: Mapping) -> dict:
-    """The part of a config that must match for a checkpoint to be resumed or restored."""
-    return {k: v for k, v in cfg.items() if k not in RESUMABLE_KEYS}
+    """The part of a config that must match for a checkpoint to be resumed or restored (keys
+    added since a run was written count as their defaults: a run without `populations` trained
+    none beside the two, one without `family.train_distribution` is `uniform`)."""
+    out = {k: v for k, v in cfg.items() if k not in RESUMABLE_KEYS}
+    if out.get("populations") in (None, {}, dataclasses.asdict(PopulationsConfig())):
+        out.pop("populations", None)
+    if isinstance(out.get("family"), Mapping) and out["family"].get("train_distribution") == "uniform":
+        out["family"] = {k: v for k, v in out["family"].items() if k != "train_distribution"}
+    return out
 
 
 def config_diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:

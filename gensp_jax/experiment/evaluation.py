@@ -33,24 +33,29 @@ def split_family(exp: Experiment, split: str) -> TaskFamily:
     return exp.spec.train if split == "train" else exp.spec.heldout
 
 
-def _returns(gen_act, spec_act, env, name, oracle, episodes, train, family, gen_state, specialists, key,
-             n_train=None):
-    """All evaluation rollouts of one point (common random numbers) and its exact oracle values.
-    Task i is played by specialist `family.task_ids[i]` (the nearest training task on held-out
-    splits), which sees task id 0: its context is none. n_train: the point's real training
-    tasks when `train` is padded (a sweep group); None: all of them."""
+def _returns(gen_act, spec_act, dr_act, env, name, oracle, episodes, train, family, gen_state, specialists,
+             dr_state, key, n_train=None):
+    """All evaluation rollouts of one point (common random numbers) and its exact oracle values:
+    (G_gen, G_spec, G_opt, J_opt, baselines, G_dr). Task i is played by specialist
+    `family.task_ids[i]` (the nearest training task on held-out splits), which sees task id 0:
+    its context is none; the domain-randomization generalist (`dr_act`, None: not trained) on the
+    same episodes. n_train: the point's real training tasks when `train` is padded (a sweep
+    group); None: all of them."""
     spec_states = jax.tree.map(lambda p: p[family.task_ids], specialists)
     spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
     G_gen = ev.task_returns(env, ev.trainer_policy_fn(gen_act), gen_state, family, key,
                             episodes, per_task_params=False)
     G_spec = ev.task_returns(env, ev.trainer_policy_fn(spec_act), spec_states, spec_family,
                              key, episodes, per_task_params=True)
+    G_dr = None if dr_act is None else ev.task_returns(env, ev.trainer_policy_fn(dr_act), dr_state, family, key,
+                                                       episodes, per_task_params=False)
     if oracle != "lqr":
-        return G_gen, G_spec, None, None, None
+        return G_gen, G_spec, None, None, None, G_dr
     G_opt = ev.task_returns(env, ev.riccati_policy_fn, ev.riccati_gains(env, family), family, key,
                             episodes, per_task_params=True)
     spec = FamilySpec(name, env, train, family)
-    return G_gen, G_spec, G_opt, oracle_returns(spec, family), linear_baselines(spec, family, n_train=n_train)
+    return (G_gen, G_spec, G_opt, oracle_returns(spec, family), linear_baselines(spec, family, n_train=n_train),
+            G_dr)
 
 
 def _point_families(exps, split: str):
@@ -65,30 +70,29 @@ def _point_families(exps, split: str):
 def evaluation_program(exps, state, split: str = "train", episodes: int | None = None):
     """The evaluation of `split` compiled ahead of time for population states shaped like
     `state` (arrays or ShapeDtypeStructs): `program(state, key) -> (G_gen, G_spec, G_opt, J_opt,
-    baselines)`. `exps`: one `Experiment` (`state` unstacked) or a sweep group's list of them
+    baselines, G_dr)` (see `_returns`). `exps`: one `Experiment` (`state` unstacked) or a sweep group's list of them
     (`state` stacked `[P, ...]`, outputs `[P, N_max, ...]`; `point_returns` takes point i's).
     One point runs through the run's program cache; the host loop compiles it in a thread
     while training runs."""
     single = isinstance(exps, Experiment)
     exp = exps if single else exps[0]
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
-    statics = (exp.generalist.act, exp.specialist.act, exp.spec.env, exp.spec.name, ev.oracle_kind(exp.spec),
+    dr_act = None if exp.dr_generalist is None else exp.dr_generalist.act
+    statics = (exp.generalist.act, exp.specialist.act, dr_act, exp.spec.env, exp.spec.name, ev.oracle_kind(exp.spec),
                episodes)
     fn = functools.partial(_returns, *statics)
     key = jax.eval_shape(jax.random.PRNGKey, 0)
+    states = lambda s: (policy_state(s.generalist), policy_state(s.specialists), policy_state(s.dr_generalist))
     if single:
-        args = (exp.spec.train, split_family(exp, split), policy_state(state.generalist),
-                policy_state(state.specialists), key)
+        args = (exp.spec.train, split_family(exp, split), *states(state), key)
         programs = program_cache(exp)
         compiled = (jax.jit(fn).lower(*args).compile() if programs is None
                     else programs.compile(f"eval/{split}/{episodes}", fn, args))
-        return lambda s, k: compiled(exp.spec.train, split_family(exp, split), policy_state(s.generalist),
-                                     policy_state(s.specialists), k)
+        return lambda s, k: compiled(exp.spec.train, split_family(exp, split), *states(s), k)
     train, family, n_train = _point_families(exps, split)
-    over_points = jax.vmap(fn, in_axes=(0, 0, 0, 0, None, 0))
-    compiled = jax.jit(over_points).lower(train, family, policy_state(state.generalist),
-                                          policy_state(state.specialists), key, n_train).compile()
-    return lambda s, k: compiled(train, family, policy_state(s.generalist), policy_state(s.specialists), k, n_train)
+    over_points = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None, 0))
+    compiled = jax.jit(over_points).lower(train, family, *states(state), key, n_train).compile()
+    return lambda s, k: compiled(train, family, *states(s), k, n_train)
 
 
 def point_returns(returns, i: int, n_tasks: int):
@@ -111,15 +115,16 @@ def population_returns(exp: Experiment, state, split: str = "train", episodes: i
     """Raw evaluation returns on `split`, common random numbers for every policy: `generalist`,
     `specialists` `[N, E]` (held-out tasks: the nearest training task's specialist) and, on
     linear families, the Riccati policy's `optimal` `[N, E]` on the same episodes, the exact
-    `oracle_J` `[N]` and the classical `baselines` (name -> `[N]`); None elsewhere.
+    `oracle_J` `[N]` and the classical `baselines` (name -> `[N]`); None elsewhere; the
+    domain-randomization generalist's `dr_generalist` `[N, E]` where it was trained, else None.
     `program`: this split's `evaluation_program` if already compiled."""
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     # The evaluation runs on one device (several hosts: every process evaluates the whole state).
     state = jax.device_put(sharding.fully_addressable(state), jax.devices()[0])
     program = program or evaluation_program(exp, state, split, episodes)
-    G_gen, G_spec, G_opt, J_opt, baselines = jax.device_get(program(state, key))
+    G_gen, G_spec, G_opt, J_opt, baselines, G_dr = jax.device_get(program(state, key))
     return {"generalist": G_gen, "specialists": G_spec, "optimal": G_opt, "oracle_J": J_opt,
-            "baselines": baselines}
+            "baselines": baselines, "dr_generalist": G_dr}
 
 
 def evaluate_populations(exp: Experiment, state, split: str = "train", episodes: int | None = None,
@@ -127,14 +132,15 @@ def evaluate_populations(exp: Experiment, state, split: str = "train", episodes:
     """The report's evaluation part for `split` (`population_returns`, then `report_from_returns`)."""
     G = population_returns(exp, state, split, episodes, seed, program)
     return report_from_returns(exp, split, G["generalist"], G["specialists"], G["optimal"], G["oracle_J"],
-                               G["baselines"])
+                               G["baselines"], G["dr_generalist"])
 
 
 def report_from_returns(exp: Experiment, split: str, G_gen, G_spec, G_opt=None, J_opt=None,
-                        baselines: dict | None = None) -> dict:
+                        baselines: dict | None = None, G_dr=None) -> dict:
     """The report's evaluation part for `split` from the evaluation returns `[N, E]` of both
     populations (and, on linear families, the Riccati policy's `G_opt` on the same episodes with
-    the exact `J_opt [N]`, and the classical `baselines`: name -> `[N]`)."""
+    the exact `J_opt [N]`, and the classical `baselines`: name -> `[N]`; the domain-randomization
+    generalist's `G_dr`, with `context_gain`: what the generalist's context is worth beyond it)."""
     family = split_family(exp, split)
     env = exp.spec.env
     oracle, J_opt = ev.oracle_values(exp.spec, family, J_opt)
@@ -166,6 +172,12 @@ def report_from_returns(exp: Experiment, split: str, G_gen, G_spec, G_opt=None, 
     if baselines is not None:
         report["baselines"] = {name: ev.summarize(J, np.zeros_like(J), w, J_opt, labels)
                                for name, J in baselines.items()}
+    if G_dr is not None:
+        J_dr, se_dr = est(G_dr)
+        report["populations"]["dr_generalist"] = ev.summarize(J_dr, se_dr, w, J_opt, labels)
+        report["context_gain"] = ev.paired_gain(np.asarray(G_gen, np.float64) - np.asarray(G_dr, np.float64), w)
+    if exp.spec.obs_layout is not None:
+        report["obs_layout"] = [{"key": k, "shape": list(shape)} for k, shape in exp.spec.obs_layout]
     return report
 
 
@@ -173,7 +185,11 @@ def stated_budget(exp: Experiment) -> dict:
     """The report's `budget`: the config's data budget over the run's updates (BC: the
     demonstrations, no env interaction), with the demonstrations' counts where there are any."""
     cfg = exp.cfg
-    budget = cfg.budget.as_dict(cfg.trainer.updates, lane_steps(cfg.trainer, exp.spec.env.horizon))
+    steps = lane_steps(cfg.trainer, exp.spec.env.horizon)
+    budget = cfg.budget.as_dict(cfg.trainer.updates, steps)
+    if cfg.populations.dr_generalist:  # as many episodes as the generalist, outside the matched pair
+        budget["env_steps_dr_generalist"] = budget["env_steps_generalist"]
+        budget["env_steps_total"] += budget["env_steps_dr_generalist"]
     if cfg.trainer_name == "bc":
         budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
     if exp.demos_meta is not None:

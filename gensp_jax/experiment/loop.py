@@ -140,6 +140,10 @@ def chunk_metrics(step: int, metrics) -> dict:
     if "param_norm" in gen:  # trainers that log it (differentiable rollouts)
         row["generalist"]["param_norm"] = float(np.mean(gen["param_norm"]))
         row["specialists"]["param_norm"] = float(np.mean(spec["param_norm"]))
+    dr = metrics.get("dr_generalist")
+    if dr is not None:
+        row["dr_generalist"] = {"loss": float(np.mean(dr["loss"])), "mean_return": float(_returns_mean(dr["mean_return"])),
+                                "grad_norm": float(np.mean(dr["grad_norm"])), "nonfinite": int(np.sum(dr["nonfinite"]))}
     return row
 
 
@@ -160,7 +164,8 @@ def check_finite_chunk(per_point: list, names: list, step: int, ckpt) -> None:
     for m, name in zip(per_point, names):
         flags = m["finite"]
         where = ([] if flags["generalist"] else ["generalist"]) + [
-            f"specialist {i}" for i in np.flatnonzero(~np.asarray(flags["specialists"], bool))]
+            f"specialist {i}" for i in np.flatnonzero(~np.asarray(flags["specialists"], bool))] + (
+            [] if flags.get("dr_generalist", True) else ["dr_generalist"])
         bad += [w if name is None else f"{name}: {w}" for w in where]
     if bad:
         last = ckpt.latest_step()

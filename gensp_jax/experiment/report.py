@@ -4,20 +4,19 @@ from __future__ import annotations
 
 
 def format_table(report: dict) -> str:
-    """Per task: descriptor, generalist J, specialists J, oracle J*; then mean / worst / q10 /
+    """Per task: descriptor, generalist J, specialists J (and the DR generalist's), oracle J*; then mean / worst / q10 /
     regret rows, the problem-1 decomposition, each embodiment's means (several embodiments) and
     the classical baselines."""
-    gen = report["populations"]["generalist"]
-    spec = report["populations"]["specialists"]
+    pops = [p for p in ("generalist", "specialists", "dr_generalist") if p in report["populations"]]
+    titles = {"generalist": "generalist", "specialists": "specialists", "dr_generalist": "DR generalist"}
     oracle = {"lqr": "J* (LQR)", "exact": "J* (exact)"}.get(report["oracle"], "J* (best spec.)")
     names = [k for k in report["tasks"][0] if k not in ("task", "nearest_train_task")]
-    head = ["task"] + names + ["generalist", "+-", "specialists", "+-", oracle]
+    head = ["task"] + names + [c for p in pops for c in (titles[p], "+-")] + [oracle]
     rows = []
     for i, t in enumerate(report["tasks"]):
-        g, s = gen["per_task"][i], spec["per_task"][i]
-        rows.append([str(t["task"])] + [f"{t[n]:.4g}" for n in names]
-                    + [f"{g['J']:.5f}", f"{g['J_stderr']:.1e}", f"{s['J']:.5f}", f"{s['J_stderr']:.1e}",
-                       f"{report['oracle_J'][i]:.5f}"])
+        cells = [c for p in pops for c in (f"{report['populations'][p]['per_task'][i]['J']:.5f}",
+                                           f"{report['populations'][p]['per_task'][i]['J_stderr']:.1e}")]
+        rows.append([str(t["task"])] + [f"{t[n]:.4g}" for n in names] + cells + [f"{report['oracle_J'][i]:.5f}"])
     pad = [""] * len(names)
     for label, key, fmt in (("mean", "mean", "{:.5f}"), ("worst", "worst", "{:.5f}"),
                             ("q10", "q10", "{:.5f}"), ("regret", "regret", "{:.5f}"),
@@ -25,7 +24,8 @@ def format_table(report: dict) -> str:
                             ("worst-task regret %", "worst_task_regret_rel", "{:.3%}")):
         oracle_cell = f"{report['oracle_mean']:.5f}" if key == "mean" else (
             f"{min(report['oracle_J']):.5f}" if key == "worst" else "")
-        rows.append([label] + pad + [fmt.format(gen[key]), "", fmt.format(spec[key]), "", oracle_cell])
+        rows.append([label] + pad + [c for p in pops for c in (fmt.format(report["populations"][p][key]), "")]
+                    + [oracle_cell])
     widths = [max(len(r[c]) for r in rows + [head]) for c in range(len(head))]
     line = lambda r: "  ".join(x.rjust(w) for x, w in zip(r, widths))
     out = [f"{report['family']} ({report['split']} split, N={report['n_tasks']}): {report['estimator']}",
@@ -36,6 +36,10 @@ def format_table(report: dict) -> str:
     out.append(f"decomposition of the generalist's regret: optimization error of specialists "
                f"{d['optimization_error_specialists']:.5f} + generalist vs trained specialists "
                f"{d['generalist_vs_specialists']:.5f}")
+    if "context_gain" in report:
+        c = report["context_gain"]
+        out.append(f"context gain (generalist - DR generalist, paired): {c['mean']:+.5f} +- {c['mean_stderr']:.1e}; "
+                   f"better on tasks {c['tasks_better'] or 'none'}, worse on {c['tasks_worse'] or 'none'} (> 2 s.e.)")
     for e in report.get("embodiments", []):
         out.append(f"embodiment {e['embodiment']:<10} tasks {e['tasks'][0]}-{e['tasks'][-1]}: generalist "
                    f"{e['generalist_mean']:.5f}  specialists {e['specialists_mean']:.5f}  generalist vs "

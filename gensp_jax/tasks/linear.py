@@ -8,6 +8,7 @@ Both have exact oracles in `gensp_jax.oracles.lqr`.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -59,12 +60,18 @@ class LinearGaussianEnv(Env):
 
 @dataclasses.dataclass(frozen=True)
 class FamilySpec:
-    """What a family builder returns: the env and the train / held-out task families."""
+    """What a family builder returns: the env and the train / held-out task families, and
+    (where the family declares one) `sample_task(key) -> one task's params` drawn from its
+    continuous task distribution (a domain-randomization generalist's, `uniform` over the
+    training tasks' ranges); None where it has none (`train_distribution: tasks` still works:
+    a draw of one of the N training tasks)."""
 
     name: str
     env: LinearGaussianEnv
     train: TaskFamily
     heldout: TaskFamily
+    sample_task: Callable[[jax.Array], Any] | None = None
+    obs_layout: tuple | None = None  # flattened dict observations: ((key, shape), ...) in order
 
 
 def scalar_params(a, b, lam, noise_std, x0_std) -> LinearParams:

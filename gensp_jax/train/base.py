@@ -48,10 +48,10 @@ class Trainer(NamedTuple):
     parts: Any = None  # a `train.ppo.PPOParts` or None (see above)
 
 
-def policy_state(state: TrainState) -> TrainState:
+def policy_state(state: TrainState | None) -> TrainState | None:
     """What acting needs of a state (params, aux): drop the optimizer state and the carried
-    rollout before gathering."""
-    return state.replace(opt_state=None, rollout=None)
+    rollout before gathering (None, a member not trained, stays None)."""
+    return None if state is None else state.replace(opt_state=None, rollout=None)
 
 
 def without_rollout(tree):

@@ -25,13 +25,12 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import Env
 from gensp_jax.tasks.mjx.base import (
-    check_range, device_arrays, explicit_tasks, host_arrays, physics_spec, sample_tasks,
+    as_float32, check_range, device_arrays, explicit_tasks, host_arrays, physics_spec, sample_tasks,
 )
 
 
@@ -43,11 +42,23 @@ class BraxTaskState:
     alive: jax.Array
 
 
+def flat_obs(obs, keys: tuple[str, ...] | None) -> jax.Array:
+    """An env's observation as one vector: an array as is, a dict's `keys` entries flattened and
+    concatenated in that order."""
+    if keys is None:
+        return obs
+    return jnp.concatenate([jnp.reshape(obs[k], (-1,)) for k in keys])
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class BraxTaskEnv(Env):
-    """Env contract over a brax env: `reset(key, task)`, `step(key, task, state, action)`,
-    `observe(task, state)`; `override(sys, task) -> sys` gives a task's system. Continuous
-    actions, one embodiment, no closed-form optimum (`Env`'s defaults)."""
+    """Env contract over a brax env (or a MuJoCo Playground env: the same `reset(key)` /
+    `step(state, action)` over a state with `obs`, `reward`, `done`): `reset(key, task)`,
+    `step(key, task, state, action)`, `observe(task, state)`; `override(model, task) -> model`
+    gives a task's model, the env attribute `model_attr` holds it (brax: `sys`, Playground:
+    `_mjx_model`). `obs_keys`: a dict observation's entries flattened in that order (None: the
+    observation is an array). Continuous actions, one embodiment, no closed-form optimum
+    (`Env`'s defaults)."""
 
     brax_env: Any
     override: Callable[[Any, Any], Any]
@@ -55,10 +66,12 @@ class BraxTaskEnv(Env):
     act_dim: int
     horizon: int
     discount: float
+    model_attr: str = "sys"
+    obs_keys: tuple[str, ...] | None = None
 
     def env_for(self, task):
         env = copy.copy(self.brax_env)
-        env.sys = self.override(device_arrays(self.brax_env.sys), task)
+        setattr(env, self.model_attr, self.override(device_arrays(getattr(self.brax_env, self.model_attr)), task))
         return env
 
     def reset(self, key, task) -> BraxTaskState:
@@ -67,14 +80,14 @@ class BraxTaskEnv(Env):
     def step(self, key, task, state: BraxTaskState, action):
         del key  # brax envs draw their own noise from state.info["rng"]
         nxt = self.env_for(task).step(state.inner, action)
-        finite = jnp.all(jnp.isfinite(nxt.obs))
+        finite = jnp.all(jnp.isfinite(flat_obs(nxt.obs, self.obs_keys)))
         alive = state.alive & (nxt.done < 0.5) & finite
         inner = jax.tree.map(lambda new, old: jnp.where(state.alive & finite, new, old), nxt, state.inner)
         reward = jnp.where(state.alive & finite, nxt.reward, 0.0)
         return BraxTaskState(inner=inner, alive=alive), reward, ~alive
 
     def observe(self, task, state: BraxTaskState):
-        return state.inner.obs
+        return flat_obs(state.inner.obs, self.obs_keys)
 
 
 def brax_env(name: str, solver_iterations: int | None = None, ls_iterations: int | None = None, **kwargs):
@@ -149,7 +162,7 @@ def hopper(n_tasks: int = 8, torso_mass: tuple = (2.5, 5.0), friction: tuple = (
     torso = mujoco.mj_name2id(env.sys.mj_model, mujoco.mjtObj.mjOBJ_BODY, "torso")
 
     def params(raw):
-        raw = np.asarray(raw, np.float32)
+        raw = as_float32(raw)
         return HopperParams(torso_mass=raw[:, 0], friction=raw[:, 1])
 
     return brax_family("hopper", env, hopper_override(torso), params, ("torso_mass", "friction"),
@@ -179,7 +192,7 @@ def inverted_pendulum(n_tasks: int = 4, pole_mass: tuple = (2.0, 8.0), horizon: 
     def override(sys, task: PoleParams):
         return sys.replace(body_mass=jnp.asarray(sys.body_mass).at[pole].set(task.pole_mass))
 
-    params = lambda raw: PoleParams(pole_mass=np.asarray(raw, np.float32)[:, 0])
+    params = lambda raw: PoleParams(pole_mass=as_float32(raw)[:, 0])
     return brax_family("inverted_pendulum", env, override, params, ("pole_mass",),
                        sample_tasks(ranges, n_tasks, seed), sample_tasks(ranges, n_heldout, seed + 1),
                        horizon, gamma)

@@ -18,7 +18,8 @@ from flax import struct
 from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
-    MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks, uniform,
+    MJXEnv, PhysState, as_float32, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks,
+    uniform,
 )
 
 STARTS = ("up", "down")
@@ -69,7 +70,7 @@ class CartPoleEnv(MJXEnv):
 
 
 def cartpole_params(raw: np.ndarray) -> CartPoleParams:
-    raw = np.asarray(raw, np.float32)
+    raw = as_float32(raw)
     return CartPoleParams(pole_length=raw[:, 0], pole_mass=raw[:, 1], cart_mass=raw[:, 2])
 
 

@@ -22,7 +22,8 @@ from flax import struct
 from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
-    MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks, uniform,
+    MJXEnv, PhysState, as_float32, body_id, check_range, explicit_tasks, physics_spec, rod_inertia, sample_tasks,
+    uniform,
 )
 
 STARTS = ("down", "up")
@@ -73,7 +74,7 @@ class PendulumEnv(MJXEnv):
 
 
 def pendulum_params(raw: np.ndarray) -> PendulumParams:
-    raw = np.asarray(raw, np.float32)
+    raw = as_float32(raw)
     return PendulumParams(mass=raw[:, 0], length=raw[:, 1], damping=raw[:, 2])
 
 

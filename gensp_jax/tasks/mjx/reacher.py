@@ -23,7 +23,7 @@ from gensp_jax.tasks.base import make_family, nearest_task
 from gensp_jax.tasks.embodiment import EmbodimentEnv, PaddedEnv
 from gensp_jax.tasks.linear import FamilySpec
 from gensp_jax.tasks.mjx.base import (
-    MJXEnv, PhysState, body_id, check_range, explicit_tasks, physics_spec, sample_tasks, uniform,
+    MJXEnv, PhysState, as_float32, body_id, check_range, explicit_tasks, physics_spec, sample_tasks, uniform,
 )
 
 
@@ -113,7 +113,7 @@ def reacher_raw(k: int, lengths, masses, target_radius, n: int, seed: int) -> np
 
 def reacher_params(k: int):
     def params(raw: np.ndarray) -> ReacherParams:
-        raw = np.asarray(raw, np.float32)
+        raw = as_float32(raw)
         return ReacherParams(lengths=raw[:, :k], masses=raw[:, k:2 * k], target=raw[:, 2 * k:])
     return params
 
@@ -195,7 +195,7 @@ def reacher_multi(
     names = reacher_multi_names(k_max)
 
     def params(raw):
-        raw = np.asarray(raw, np.float32)
+        raw = as_float32(raw)
         return ReacherParams(lengths=raw[:, 1:1 + k_max], masses=raw[:, 1 + k_max:1 + 2 * k_max],
                              target=raw[:, 1 + 2 * k_max:])
 
