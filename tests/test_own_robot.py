@@ -195,8 +195,11 @@ def test_mjcf_family_under_vmap_is_finite_and_descriptors_are_the_values(tmp_pat
     obs, r, d = jax.jit(jax.vmap(jax.vmap(play, (0, None)), (None, 0)))(keys, fam.params)
     assert obs.shape == (5, 2, 15, env.obs_dim) == (5, 2, 15, 2 + 2 + 3) and r.shape == d.shape == (5, 2, 15)
     assert np.all(np.isfinite(obs)) and np.all(np.isfinite(r))
-    draws = jax.vmap(spec.sample_task)(jax.random.split(jax.random.PRNGKey(1), 256))
-    assert np.all(draws >= raw.min(0) - 1e-6) and np.all(draws <= raw.max(0) + 1e-6)
+    # the DR generalist's distribution: uniform over the declared ranges (wider than the 5 tasks)
+    draws = np.asarray(jax.vmap(spec.sample_task)(jax.random.split(jax.random.PRNGKey(1), 256)))
+    assert np.all(draws >= lo - 1e-6) and np.all(draws <= hi + 1e-6)
+    # 256 draws leave a 5% margin of a range empty with probability 0.95^256 < 2e-6
+    assert np.all(draws.min(0) < lo + 0.05 * (hi - lo)) and np.all(draws.max(0) > hi - 0.05 * (hi - lo))
 
 
 @pytest.mark.parametrize("field, value, expect", [
@@ -206,6 +209,7 @@ def test_mjcf_family_under_vmap_is_finite_and_descriptors_are_the_values(tmp_pat
     ("vary", {"body:forearm.mass": [2, 1]}, "low <= high"),
     ("vary", {"body:forearm.mass": [0, 1]}, "must be > 0"),
     ("vary", {"body:forearm.mass": [1, 2], "body.forearm.mass": [1, 2]}, "names the same quantity"),
+    ("vary", {"joint:elbow.frictionloss": [0.1, 0.2]}, "has no friction loss in the model"),
     ("reward", {"reach_target": {}}, "allowed: reach, track, upright, control"),
     ("reward", {"reach": {"site": "fingertip", "target": [0, 0, 0]}}, "its sites: tip"),
     ("reward", {"track": {"joint": "elbow"}}, "needs joint, target"),
@@ -389,7 +393,8 @@ def test_target_errors_are_one_line():
                            ("gensp_jax.tasks:no_such_builder", "has no 'no_such_builder'")):
         with pytest.raises(ConfigError, match=expect):
             validate({"family": {"_target_": target}, "policy": {}, "trainer": {"name": "diffrollout"},
-                      "budget": {"mode": "matched_per_task", "episodes_per_task": 4}, "run_dir": "x"})
+                      "budget": {"mode": "matched_per_task", "episodes_per_task": 4}, "run_dir": "x"},
+                     allow_targets=True)
 
 
 # ----------------------------------------------------------------------------- domain randomization
@@ -466,3 +471,35 @@ def test_dr_generalist_config_errors():
                            ({"family": {"name": "reacher_multi"}}, "several embodiments")):
         with pytest.raises(ConfigError, match=expect):
             build(validate({**base, **change}))
+
+
+def test_dr_generalist_is_one_context_free_policy():
+    """Under a multihead policy too, the DR generalist is one head told nothing of the task: its
+    action does not depend on the task index or the descriptor it is given."""
+    from gensp_jax.experiment.build import build
+
+    cfg = lab_config("x", dr_generalist=True)
+    cfg["policy"] = {"context": "descriptor", "head": "multihead", "head_hidden": [8]}
+    exp = build(validate(cfg))
+    state = exp.trainer.init(jax.random.PRNGKey(0), exp.train_family)
+    obs = jnp.ones((exp.spec.env.obs_dim,))
+    fam = exp.train_family
+    acts = [exp.dr_generalist.act(state.dr_generalist, obs, fam.task_ids[i], fam.descriptor[i]) for i in range(3)]
+    gens = [exp.generalist.act(state.generalist, obs, fam.task_ids[i], fam.descriptor[i]) for i in range(3)]
+    assert all(np.array_equal(acts[0], a) for a in acts[1:])
+    assert not all(np.array_equal(gens[0], g) for g in gens[1:])  # the contextual one's heads differ
+
+
+def test_mjcf_file_is_pinned_by_path_and_digest(tmp_path, monkeypatch):
+    """gensp-train stores the MJCF file's absolute path and sha256; a changed file is refused."""
+    from gensp_jax.experiment.config import pin_files
+
+    monkeypatch.chdir(tmp_path)
+    write(tmp_path, "arm.xml", ARM)
+    pinned = pin_files({"family": {"name": "mjcf", "xml": "arm.xml"}})["family"]
+    assert pinned["xml"] == str(tmp_path / "arm.xml") and len(pinned["xml_sha256"]) == 64
+    kwargs = {"xml": pinned["xml"], "reward": {"control": {}}, "n_tasks": 2, "xml_sha256": pinned["xml_sha256"]}
+    mjcf(**kwargs)
+    (tmp_path / "arm.xml").write_text(ARM.replace('damping="0.1"', 'damping="0.2"'))
+    with pytest.raises(ConfigError, match="has changed since this config was written"):
+        mjcf(**kwargs)

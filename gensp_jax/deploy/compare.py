@@ -33,7 +33,7 @@ from gensp_jax.deploy.router import STATISTICS, Estimate, TaskSet, describe, int
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import memory
 from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
-from gensp_jax.experiment.config import SPLITS, config_diff, training_identity
+from gensp_jax.experiment.config import SPLITS, config_diff, tasks_of, training_identity
 from gensp_jax.experiment.build import restore_run
 from gensp_jax.experiment.plots import _plt
 from gensp_jax.experiment.evaluation import population_returns, split_family
@@ -220,7 +220,8 @@ def task_set(exp, G: dict, split: str, episodes: int, eval_seed: int) -> TaskSet
 def check_same_tasks(configs: list[dict], names: list[str]) -> None:
     """Every run must have been trained on the same family (the same tasks get evaluated)."""
     for cfg, name in zip(configs[1:], names[1:]):
-        diff = config_diff({"family": configs[0].get("family")}, {"family": cfg.get("family")})
+        family = lambda c: tasks_of(c["family"]) if isinstance(c.get("family"), dict) else c.get("family")
+        diff = config_diff({"family": family(configs[0])}, {"family": family(cfg)})
         if diff:
             raise ConfigError("run_dir", f"{name} and {names[0]} were trained on different families "
                               f"(differ in: {', '.join(diff)}); gensp-compare evaluates all runs on the same tasks")
@@ -251,7 +252,7 @@ def evaluate_runs(run_dirs: list[str], split: str = "train", episodes: int | Non
     for run_dir, name in zip(run_dirs, names):
         exp, state, step, config = restore_run(run_dir)
         memory.check_evaluation("--episodes", exp.spec, split_family(exp, split), episodes, is_linear(exp.spec),
-                                exp.cfg.policy)
+                                exp.cfg.policy, dr_generalist=exp.cfg.populations.dr_generalist)
         G = population_returns(exp, state, split, episodes, eval_seed)
         if ts is None:
             ts = task_set(exp, G, split, episodes, eval_seed)

@@ -105,7 +105,10 @@ def build_dr_generalist(cfg: ExperimentConfig, spec: FamilySpec, layout: shardin
         sample = spec.sample_task
     else:
         sample = training_tasks_sampler(spec.train)
-    dr_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, context="none"))
+    # Told nothing of the task: no context, and one head (a multihead's would be picked by the
+    # lane's task index, which under randomization says nothing of the task played).
+    head = "concat" if cfg.policy.head == "multihead" else cfg.policy.head
+    dr_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, context="none", head=head))
     gen, _ = build_trainers(dr_cfg, dataclasses.replace(spec, env=randomized(spec.env, sample)), layout)
     return gen
 
@@ -206,7 +209,7 @@ def build_family(cfg: ExperimentConfig) -> FamilySpec:
     """The configured family. Its builder raises `ConfigError` for values it alone can judge (a
     reward table of the wrong shape); any other `ValueError` of a builder is about its values."""
     try:
-        return family_builder(cfg.family)(**cfg.family_kwargs)
+        return family_builder(cfg.family, allow_targets=True)(**cfg.family_kwargs)  # `cfg` is validated
     except ConfigError:
         raise
     except ValueError as e:
@@ -227,7 +230,8 @@ def check_memory(cfg: ExperimentConfig, spec: FamilySpec | None = None, training
         if cfg.trainer_name != "bc":  # BC plays no episodes while it trains
             memory.check_training(cfg, spec, lane_steps(cfg.trainer, spec.env.horizon),
                                   keeps_dynamics=cfg.trainer_name == "diffrollout")
-        memory.check_evaluation("eval.episodes", spec, spec.train, cfg.eval.episodes, is_linear(spec), cfg.policy)
+        memory.check_evaluation("eval.episodes", spec, spec.train, cfg.eval.episodes, is_linear(spec), cfg.policy,
+                                dr_generalist=cfg.populations.dr_generalist)
 
 
 def build(cfg: ExperimentConfig, for_training: bool = True, demos: bool = True) -> Experiment:
@@ -236,6 +240,9 @@ def build(cfg: ExperimentConfig, for_training: bool = True, demos: bool = True) 
     `demos=False`: the caller attaches them (`build_points`)."""
     check_memory(cfg, training=for_training)
     spec = build_family(cfg)
+    if spec.train.n_tasks != cfg.budget.n_tasks:
+        raise ConfigError("family.n_tasks", f"the builder {cfg.family!r} returned {spec.train.n_tasks} training tasks, "
+                         f"the config says {cfg.budget.n_tasks}: a builder makes the n_tasks it is given")
     check_memory(cfg, spec, training=for_training)
     layout = build_layout(cfg, spec)
     gen, specialists = build_trainers(cfg, spec, layout)
@@ -267,7 +274,7 @@ def program_cache(exp: Experiment) -> ProgramCache | None:
     path = exp.cfg.run.program_cache
     if not path or jax.process_count() > 1 or (exp.layout is not None and exp.layout.n_devices > 1):
         return None
-    if not is_ours(family_builder(exp.cfg.family)) or exp.cfg.family in EXTERNAL_FAMILIES:
+    if not is_ours(family_builder(exp.cfg.family, allow_targets=True)) or exp.cfg.family in EXTERNAL_FAMILIES:
         return None
     context = {k: v for k, v in dataclasses.asdict(exp.cfg).items() if k not in ("run_dir", "run")}
     context["chunk_updates"] = exp.cfg.run.chunk_updates  # the rest of `run` is host-side only

@@ -49,14 +49,17 @@ def all_finite(tree) -> bool:
 
 
 def nonfinite_members(state) -> list[str]:
-    """Which population members hold non-finite values: "generalist", "specialist 3", ..."""
+    """Which population members hold non-finite values: "generalist", "specialist 3", ...,
+    "dr_generalist"."""
     out = [] if all_finite(state.generalist) else ["generalist"]
     bad = np.zeros((), bool)
     for x in jax.tree.leaves(state.specialists):
         x = np.asarray(x)
         if np.issubdtype(x.dtype, np.floating) and x.ndim:
             bad = bad | ~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)
-    return out + [f"specialist {i}" for i in np.flatnonzero(bad)]
+    dr = getattr(state, "dr_generalist", None)
+    return out + [f"specialist {i}" for i in np.flatnonzero(bad)] + (
+        [] if dr is None or all_finite(dr) else ["dr_generalist"])
 
 
 def state_digest(tree) -> str:

@@ -23,7 +23,7 @@ import jax
 
 from gensp_jax.configs import CONFIG_DIR, config_groups, search_dirs  # noqa: F401 (re-exported)
 from gensp_jax.errors import ConfigError, NonFiniteState
-from gensp_jax.experiment.config import SPLITS, validate
+from gensp_jax.experiment.config import SPLITS, pin_files, validate
 from gensp_jax.experiment.report import format_table
 from gensp_jax.experiment.run import evaluate_run, train
 
@@ -101,9 +101,9 @@ def check_group_overrides(args: list[str]) -> None:
 def _train_task(cfg) -> None:
     from omegaconf import OmegaConf
 
-    config = OmegaConf.to_container(cfg, resolve=True)
+    config = pin_files(OmegaConf.to_container(cfg, resolve=True))
     config.pop("hydra", None)
-    exp_cfg = validate(config)
+    exp_cfg = validate(config, allow_targets=True)  # the user's own command line
     report = train(exp_cfg, config)
     if report["status"] == "interrupted":
         sys.exit(128 + report["signal"])

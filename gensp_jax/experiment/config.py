@@ -8,7 +8,9 @@ The validated `ExperimentConfig` is never mutated; derived numbers live in `Budg
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import inspect
+import os
 from typing import Any, Mapping
 
 from gensp_jax.errors import ConfigError, bounded, check_finite_tree, check_range, field_range
@@ -167,7 +169,7 @@ def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
     return cls(**kwargs)
 
 
-def _builder_params(name: str, allow_targets: bool):
+def _builder_params(name: str, allow_targets: bool = False):
     """The keyword parameters of the family builder `name` names (None: it takes any keyword)."""
     builder = family_builder(name, allow_targets)
     params = inspect.signature(builder).parameters
@@ -176,7 +178,7 @@ def _builder_params(name: str, allow_targets: bool):
     return params
 
 
-def _family(values: Mapping, allow_targets: bool = True) -> tuple[str, dict, str]:
+def _family(values: Mapping, allow_targets: bool = False) -> tuple[str, dict, str]:
     """(the family's name or `module:function` target, the builder's keywords, the training
     distribution of a domain-randomization generalist)."""
     values = dict(values)
@@ -285,7 +287,7 @@ def _budget(values: Mapping, n_tasks: int) -> Budget:
     return Budget(mode, total, total // n_tasks, n_tasks)
 
 
-def family_n_tasks(name: str, kwargs: Mapping, allow_targets: bool = True) -> int:
+def family_n_tasks(name: str, kwargs: Mapping, allow_targets: bool = False) -> int:
     """N of a family config without building it (explicit value lists win over n_tasks)."""
     for key in ("a_values", "tasks"):
         if kwargs.get(key) is not None:
@@ -299,10 +301,11 @@ def family_n_tasks(name: str, kwargs: Mapping, allow_targets: bool = True) -> in
     return default
 
 
-def validate(cfg: Mapping, allow_targets: bool = True) -> ExperimentConfig:
+def validate(cfg: Mapping, allow_targets: bool = False) -> ExperimentConfig:
     """The composed config (a plain dict, interpolations resolved) -> `ExperimentConfig`.
-    allow_targets=False: a config read from a run directory, whose `family._target_` may only
-    name a registered entry point (`tasks.registry`)."""
+    allow_targets: the config is the user's own, given on this command line, so its
+    `family._target_` may name any `module:function`; else (a config read from a run directory,
+    the default) only one a registered entry point names (`tasks.registry`)."""
     for key in cfg:
         if key not in TOP_LEVEL_KEYS:
             raise ConfigError(str(key), f"unknown key; allowed: {', '.join(TOP_LEVEL_KEYS)}")
@@ -338,21 +341,47 @@ def validate(cfg: Mapping, allow_targets: bool = True) -> ExperimentConfig:
     )
 
 
+def file_sha256(path: str) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def pin_files(config: Mapping) -> dict:
+    """A composed config with the inputs that live in files pinned (`family=mjcf`'s `xml` made
+    absolute and its contents' sha256 recorded as `xml_sha256`), so its run directory restores
+    the same model from any working directory and a changed file is refused (the builder checks
+    the digest; a resume sees it differ)."""
+    config = dict(config)
+    family = config.get("family")
+    if isinstance(family, Mapping) and family.get("name") == "mjcf" and isinstance(family.get("xml"), str):
+        family = {**family, "xml": os.path.abspath(os.path.expanduser(family["xml"]))}
+        if family.get("xml_sha256") is None and os.path.isfile(family["xml"]):
+            family["xml_sha256"] = file_sha256(family["xml"])
+        config["family"] = family
+    return config
+
+
 # Keys whose change does not change the numbers a resumed run produces (a different mesh
 # changes them only to float rounding: the order of the cross-device sums).
 RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra", "mesh")
 
 
 def training_identity(cfg: Mapping) -> dict:
-    """The part of a config that must match for a checkpoint to be resumed or restored (keys
-    added since a run was written count as their defaults: a run without `populations` trained
-    none beside the two, one without `family.train_distribution` is `uniform`)."""
+    """The part of a config that must match for a checkpoint to be resumed or restored (a run
+    written before `populations` existed trained none beside the two populations; without a DR
+    generalist, `family.train_distribution` is unused)."""
     out = {k: v for k, v in cfg.items() if k not in RESUMABLE_KEYS}
     if out.get("populations") in (None, {}, dataclasses.asdict(PopulationsConfig())):
         out.pop("populations", None)
-    if isinstance(out.get("family"), Mapping) and out["family"].get("train_distribution") == "uniform":
-        out["family"] = {k: v for k, v in out["family"].items() if k != "train_distribution"}
+    if "populations" not in out and isinstance(out.get("family"), Mapping):  # no DR generalist: unused
+        out["family"] = tasks_of(out["family"])
     return out
+
+
+def tasks_of(family: Mapping) -> dict:
+    """A family config less what does not change its tasks (`train_distribution`: what a DR
+    generalist draws from)."""
+    return {k: v for k, v in family.items() if k != "train_distribution"}
 
 
 def config_diff(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:

@@ -86,16 +86,18 @@ def policy_widths(policy) -> tuple[int, ...]:
 def check_training(cfg, spec, lane_steps: int, keeps_dynamics: bool, available: int | None = None) -> None:
     """Refuse a training config whose update cannot fit (`budget`, `family.n_tasks`)."""
     b = cfg.budget
-    lanes = b.generalist_episodes + b.n_tasks * b.specialist_episodes
+    lanes = b.generalist_episodes * (2 if cfg.populations.dr_generalist else 1) + b.n_tasks * b.specialist_episodes
     need = train_lower_bound(lanes, lane_steps, lane_state_bytes(spec.env, spec.train),
                              step_bytes(spec.env, policy_widths(cfg.policy)), keeps_dynamics)
     check_fits("budget", need, f"one update of {lanes} episode lanes x {lane_steps} steps "
                f"(N={b.n_tasks} tasks)", available)
 
 
-def check_evaluation(field: str, spec, family, episodes: int, linear: bool, policy, available: int | None = None):
+def check_evaluation(field: str, spec, family, episodes: int, linear: bool, policy, available: int | None = None,
+                     dr_generalist: bool = False):
     """Refuse an evaluation of `episodes` per task of `family` that cannot fit."""
-    policies = 3 if linear else 2  # generalist, specialists (and the Riccati policy)
+    # generalist, specialists (and the Riccati policy, the domain-randomization generalist)
+    policies = 2 + int(linear) + int(dr_generalist)
     need = eval_lower_bound(family.n_tasks, episodes, policies, lane_state_bytes(spec.env, family),
                             step_bytes(spec.env, policy_widths(policy)))
     check_fits(field, need, f"evaluating {episodes} episodes x {family.n_tasks} tasks x {policies} policies",

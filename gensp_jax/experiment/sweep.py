@@ -35,7 +35,7 @@ from gensp_jax.configs import CONFIG_DIR
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import sweep_report
 from gensp_jax.experiment.build import build_family, build_points
-from gensp_jax.experiment.config import ExperimentConfig, training_identity, validate
+from gensp_jax.experiment.config import ExperimentConfig, pin_files, training_identity, validate
 from gensp_jax.experiment.loop import Group, Point, StopRequested, enable_compilation_cache, train_points, writing
 from gensp_jax.experiment.plots import PlotWorker
 from gensp_jax.experiment.rundir import check_resumable, write_text
@@ -126,9 +126,9 @@ def make_points(sweep_dir: str, overrides: Sequence[str]) -> list[Point]:
         run_dir = os.path.join(sweep_dir, name)
         quoted = run_dir.replace("\\", "\\\\").replace("'", "\\'")
         cfg = _hydra_compose(plain + list(combo) + [f"run_dir='{quoted}'"])
-        config = OmegaConf.to_container(cfg, resolve=True)
+        config = pin_files(OmegaConf.to_container(cfg, resolve=True))
         config.pop("hydra", None)
-        points.append(Point(name, config, validate(config)))
+        points.append(Point(name, config, validate(config, allow_targets=True)))  # the command line's
     if len({p.name for p in points}) != len(points):
         raise ConfigError("hydra.sweeper.params", "two points share a name; each key may appear once")
     for p in points:
@@ -321,7 +321,8 @@ def run_sweep(sweep_dir: str, overrides: Sequence[str], path: str = "auto", log=
                 break
     summary.update(status=status, wall_s=time.perf_counter() - t0)
     if status == "finished" and report:
-        study = sweep_report.write_study(sweep_dir)
+        trusted = frozenset(p.cfg.family for p in points if ":" in p.cfg.family)  # this command line's own
+        study = sweep_report.write_study(sweep_dir, trusted=trusted)
         summary["study"] = {k: study[k] for k in ("fits", "problem2") if k in study}
     if status == "interrupted":
         log(f"stopped: finished points are kept; run the same command to resume {sweep_dir}")

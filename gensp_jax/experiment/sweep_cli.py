@@ -11,7 +11,7 @@ import sys
 
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import sweep
-from gensp_jax.experiment.cli import ArgumentParser, check_group_overrides, fail, guarded
+from gensp_jax.experiment.cli import ArgumentParser, check_group_overrides, fail, guarded, with_python_family
 from gensp_jax.experiment.sweep_report import write_study
 
 
@@ -29,7 +29,7 @@ def sweep_main(argv: list[str] | None = None) -> None:
     parser.add_argument("--path", default="auto", help="auto | sequential")
     parser.add_argument("--dry-run", action="store_true", help="print the plan and exit")
     args = parser.parse_args(argv)
-    plain, sweeps = sweep.split_overrides(args.overrides)
+    plain, sweeps = sweep.split_overrides(with_python_family(args.overrides))
     swept = [o for key, grid in sweeps.items() for (o,) in sweep.expand_grid({key: grid})]
     check_group_overrides(plain + swept)  # e.g. policy=film,nope: one line naming the option
     if args.path not in sweep.PATHS:

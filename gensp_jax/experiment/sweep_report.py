@@ -43,7 +43,7 @@ from gensp_jax.experiment.run import evaluate_run
 from gensp_jax.experiment.rundir import write_json
 from gensp_jax.experiment.sweep_plots import POPS, feature
 from gensp_jax.policies.networks import PolicyConfig
-from gensp_jax.tasks import FAMILIES
+from gensp_jax.tasks import family_builder
 
 
 def _read(path):
@@ -61,7 +61,7 @@ def _read(path):
 def _actor_params(policy: PolicyConfig, family: str, family_json: str, n_tasks: int, trainer: str) -> tuple[int, int]:
     """(d_generalist, d_specialist): actor parameter counts (plus BC/PPO's log-std vector) of a
     validated point config's policy on its family."""
-    spec = FAMILIES[family](**json.loads(family_json))
+    spec = family_builder(family, allow_targets=True)(**json.loads(family_json))  # its config was validated
     env = spec.env
     out = env.n_actions or env.act_dim
     extra = env.act_dim if trainer in ("bc", "ppo", "bc_rl") and not env.n_actions else 0
@@ -82,8 +82,9 @@ def _data_budget(report: dict) -> tuple[float, str]:
     return float(b.get("updates", 0) * b.get("generalist_episodes_per_update", 0)), "episodes"
 
 
-def load_point(run_dir: str) -> dict | None:
-    """A finished point's record for the study, or None if it is not finished."""
+def load_point(run_dir: str, trusted: frozenset = frozenset()) -> dict | None:
+    """A finished point's record for the study, or None if it is not finished. trusted: the
+    `family._target_`s of this command line's own points (`run_sweep`), which may be imported."""
     path = os.path.join(run_dir, "report.json")
     if not (os.path.exists(path) and os.path.exists(os.path.join(run_dir, "config.json"))):
         return None
@@ -91,7 +92,8 @@ def load_point(run_dir: str) -> dict | None:
     if report.get("status") != "finished":
         return None
     n, kind = _data_budget(report)
-    cfg = validate({**config, "run_dir": run_dir})  # a point's stored config is input like any other
+    family = config.get("family") if isinstance(config.get("family"), dict) else {}
+    cfg = validate({**config, "run_dir": run_dir}, allow_targets=family.get("_target_") in trusted)
     d_gen, d_spec = _actor_params(cfg.policy, cfg.family, json.dumps(cfg.family_kwargs, sort_keys=True),
                                   report["n_tasks"], cfg.trainer_name)
     keys = ("mean", "mean_stderr", "worst", "q10", "regret", "regret_rel", "worst_task_regret",
@@ -127,12 +129,12 @@ def heldout_rows(held: dict, train: dict) -> list[dict]:
     return rows
 
 
-def load_points(sweep_dir: str) -> list[dict]:
+def load_points(sweep_dir: str, trusted: frozenset = frozenset()) -> list[dict]:
     out = []
     for name in sorted(os.listdir(sweep_dir)):
         path = os.path.join(sweep_dir, name)
         if os.path.isdir(path) and not name.startswith("_"):
-            rec = load_point(path)
+            rec = load_point(path, trusted)
             if rec is not None:
                 out.append(rec)
     return out
@@ -308,15 +310,17 @@ def build_study(points: list[dict], sweep_dir: str = "") -> dict:
     return study
 
 
-def write_study(sweep_dir: str, heldout: bool = False, plots: bool = True, log=print) -> dict:
+def write_study(sweep_dir: str, heldout: bool = False, plots: bool = True, log=print,
+                trusted: frozenset = frozenset()) -> dict:
     """Rebuild `sweep_report.json` and the plots from the finished points in `sweep_dir`.
-    heldout: first evaluate the held-out split of points that lack `report_heldout.json`."""
+    heldout: first evaluate the held-out split of points that lack `report_heldout.json`.
+    trusted: `family._target_`s the caller's own command line named (`load_point`)."""
     if heldout:
         for name in sorted(os.listdir(sweep_dir)):
             d = os.path.join(sweep_dir, name)
             if os.path.exists(os.path.join(d, "report.json")) and not os.path.exists(os.path.join(d, "report_heldout.json")):
                 evaluate_run(d, "heldout")
-    points = load_points(sweep_dir)
+    points = load_points(sweep_dir, trusted)
     if not points:
         raise FileNotFoundError(f"{sweep_dir} holds no finished points (<point>/report.json)")
     study = build_study(points, sweep_dir)

@@ -22,7 +22,7 @@ FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit,
 TRAIN_DISTRIBUTIONS = ("uniform", "tasks")
 
 
-def family_builder(name: str, allow_targets: bool = True):
+def family_builder(name: str, allow_targets: bool = False):
     """The builder a family config's name (or `_target_`) stands for (`registry.family_builder`)."""
     return registry.family_builder(name, FAMILIES, allow_targets)
 

@@ -31,18 +31,15 @@ def entry_points() -> dict:
 
 
 def load_target(target: str, field: str = "family._target_") -> Callable:
-    """The callable `module:attr` (or `module.attr`) names; a bad target is one line."""
-    if not isinstance(target, str) or not target.strip():
-        raise ConfigError(field, f"must be 'module:function', got {target!r}")
-    module_name, sep, attr = target.partition(":")
-    if not sep:
-        module_name, _, attr = target.rpartition(".")
+    """The callable `module:attr` names; a bad target, or a module that fails to import, is one
+    line."""
+    module_name, _, attr = target.partition(":")
     if not module_name or not attr:
         raise ConfigError(field, f"must be 'module:function', got {target!r}")
     try:
         module = importlib.import_module(module_name)
-    except ImportError as e:
-        raise ConfigError(field, f"cannot import {module_name!r}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - the user's module: ImportError, SyntaxError, its own errors
+        raise ConfigError(field, f"cannot import {module_name!r}: {type(e).__name__}: {e}") from None
     obj = module
     for part in attr.split("."):
         if not hasattr(obj, part):
@@ -63,10 +60,11 @@ def trusted(target: str) -> bool:
     return any(ep.value.replace(" ", "") == target.replace(" ", "") for ep in entry_points().values())
 
 
-def family_builder(name: str, families: dict, allow_targets: bool = True) -> Callable:
+def family_builder(name: str, families: dict, allow_targets: bool = False) -> Callable:
     """The builder `name` stands for: `families[name]`, a registered entry point, or (a
-    `module:function` target) the callable it names. `allow_targets=False` (a config read from
-    a run directory): only targets that a registered entry point names."""
+    `module:function` target) the callable it names: with `allow_targets` (a config the user
+    gave on this command line) any, else (a config read from a run directory, the default) only
+    targets that a registered entry point names."""
     if name in families:
         return families[name]
     if is_target(name):

@@ -4,4 +4,4 @@ n_tasks: 2
 n_arms: 2
 reward_tables: null   # N lists of K mean rewards
 noise_std: 0.0
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: tasks    # a DR generalist's tasks (populations.dr_generalist): one of the N training tasks per episode

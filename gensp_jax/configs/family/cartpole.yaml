@@ -12,4 +12,4 @@ seed: 0
 tasks: null               # rows [pole_length, pole_mass, cart_mass]
 heldout_tasks: null
 n_heldout: 8
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the ranges | tasks

@@ -11,4 +11,4 @@ heldout_tasks: null
 n_heldout: 8
 solver_iterations: null  # MJX constraint-solver caps (null: the model's 100 / 50); see brax_env
 ls_iterations: null
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the box the training tasks span | tasks

@@ -9,4 +9,4 @@ r: 0.1
 noise_std: 0.01
 x0_std: 1.0
 heldout_index: null   # null: half-integer joint indices plus one beyond each end
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: tasks    # a DR generalist's tasks (populations.dr_generalist): one of the N training tasks per episode

@@ -14,5 +14,6 @@ keyframe: null            # start from this keyframe's qpos instead of qpos0
 seed: 0
 tasks: null               # rows of values, in the sorted order of the vary names
 heldout_tasks: null
+xml_sha256: null          # recorded by gensp-train: a file changed since is refused
 n_heldout: 8
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the ranges | tasks

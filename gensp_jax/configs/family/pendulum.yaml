@@ -12,4 +12,4 @@ seed: 0                 # the draw of the training tasks (held-out: seed + 1)
 tasks: null             # rows [mass, length, damping] override the draw
 heldout_tasks: null
 n_heldout: 8
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the ranges | tasks

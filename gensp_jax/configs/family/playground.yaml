@@ -12,4 +12,4 @@ heldout_tasks: null
 n_heldout: 8
 obs_keys: null            # a dict observation's keys to flatten, in order; null: all, sorted
 config_overrides: null    # the env's Playground config (impl defaults to jax: MJX's JAX implementation)
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the ranges | tasks

@@ -12,4 +12,4 @@ seed: 0
 tasks: null                  # rows [lengths (k), masses (k), target_x, target_y]
 heldout_tasks: null
 n_heldout: 8
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the box the training tasks span | tasks

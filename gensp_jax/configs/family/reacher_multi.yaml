@@ -12,4 +12,4 @@ gamma: 0.99
 frame_skip: 4
 seed: 0
 n_heldout: 8
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: uniform  # unused: a DR generalist over several embodiments is refused

@@ -11,4 +11,4 @@ noise_std: 0.01
 x0_std: 1.0
 a_values: null    # a list overrides linspace(a_min, a_max, n_tasks)
 heldout_a: null   # null: midpoints between training a's plus one step beyond each end
-train_distribution: uniform  # a DR generalist's tasks (populations.dr_generalist): uniform over the tasks' ranges | tasks
+train_distribution: tasks    # a DR generalist's tasks (populations.dr_generalist): one of the N training tasks per episode

@@ -224,11 +224,15 @@ def as_float32(raw):
     return raw.astype(jnp.float32) if isinstance(raw, jax.Array) else np.asarray(raw, np.float32)
 
 
-def uniform_task_sampler(params_fn, train_raw):
-    """`sample(key) -> one task's params`, its raw parameters uniform over the box the training
+def uniform_task_sampler(params_fn, train_raw, ranges=None):
+    """`sample(key) -> one task's params`, its raw parameters uniform over `ranges` (`[(low,
+    high)]` per column, the family's declared task ranges) or else over the box the training
     tasks `train_raw [N, C]` span (each column from its min to its max): the task distribution
     a domain-randomization generalist trains on. `params_fn` must take a jax array too."""
-    lo, hi = (np.asarray(f(np.asarray(train_raw), axis=0), np.float32) for f in (np.min, np.max))
+    if ranges is None:
+        lo, hi = (np.asarray(f(np.asarray(train_raw), axis=0), np.float32) for f in (np.min, np.max))
+    else:
+        lo, hi = (np.asarray([r[k] for r in ranges], np.float32).reshape(-1) for k in (0, 1))
 
     def sample(key):
         raw = jax.random.uniform(key, (1, lo.shape[0]), jnp.float32, lo, hi)
@@ -237,13 +241,13 @@ def uniform_task_sampler(params_fn, train_raw):
     return sample
 
 
-def physics_spec(name: str, env, params_fn, names, train_raw, heldout_raw):
+def physics_spec(name: str, env, params_fn, names, train_raw, heldout_raw, sample_ranges=None):
     """`FamilySpec` from raw task parameters `[N, C]` / `[M, C]` (descriptor = the raw
     parameters, standardized with the training tasks' statistics) and `params_fn(raw) ->
     params pytree [M, ...]` (numpy or jax arrays in, the same out). Held-out tasks carry the
-    index of their nearest training task; `sample_task` draws uniformly over the training
-    tasks' ranges (`uniform_task_sampler`)."""
+    index of their nearest training task; `sample_task` draws uniformly over `sample_ranges`
+    (the family's declared ranges) or the box the training tasks span (`uniform_task_sampler`)."""
     train = make_family(params_fn(train_raw), train_raw, train_raw, np.arange(len(train_raw)), names)
     held_ids = nearest_task(heldout_raw, train_raw)
     heldout = make_family(params_fn(heldout_raw), heldout_raw, train_raw, held_ids, names)
-    return FamilySpec(name, env, train, heldout, sample_task=uniform_task_sampler(params_fn, train_raw))
+    return FamilySpec(name, env, train, heldout, sample_task=uniform_task_sampler(params_fn, train_raw, sample_ranges))

@@ -43,10 +43,10 @@ class BraxTaskState:
 
 
 def flat_obs(obs, keys: tuple[str, ...] | None) -> jax.Array:
-    """An env's observation as one vector: an array as is, a dict's `keys` entries flattened and
-    concatenated in that order."""
+    """An env's observation as one vector: an array flattened, a dict's `keys` entries flattened
+    and concatenated in that order."""
     if keys is None:
-        return obs
+        return jnp.reshape(obs, (-1,))
     return jnp.concatenate([jnp.reshape(obs[k], (-1,)) for k in keys])
 
 

@@ -89,4 +89,5 @@ def cartpole(
     held = (sample_tasks(ranges, n_heldout, seed + 1) if heldout_tasks is None
             else explicit_tasks("heldout_tasks", heldout_tasks, 3))
     env = CartPoleEnv(horizon=int(horizon), discount=float(gamma), frame_skip=int(frame_skip), start=start)
-    return physics_spec("cartpole", env, cartpole_params, ("pole_length", "pole_mass", "cart_mass"), train, held)
+    return physics_spec("cartpole", env, cartpole_params, ("pole_length", "pole_mass", "cart_mass"), train, held,
+                        sample_ranges=ranges)

@@ -8,9 +8,10 @@ a bad one is one line listing the names the model has.
 
 The state carried is the whole `mjx.Data` (contacts' warm start, actuator activations and
 sensors included), so any model steps as MuJoCo steps it. An action `[nu]` is squashed into each
-limited actuator's control range (`ctrl = low + (tanh(a) + 1) / 2 (high - low)`); an unlimited
-actuator gets `a`. Episodes start at the model's `qpos0` (or a keyframe) with uniform noise of
-`init_noise` on qpos and qvel, run `horizon` steps of `frame_skip` physics steps each, and end
+limited actuator's control range (`ctrl = low + (tanh(a) + 1) / 2 (high - low)`; so leave
+the policy unsquashed, `trainer.tanh=false`); an unlimited actuator gets `a`. Episodes start
+at the model's `qpos0` and zero velocity (or a keyframe's qpos and qvel) with uniform noise of
+`init_noise` on the hinge and slide coordinates and on qvel, run `horizon` steps of `frame_skip` physics steps each, and end
 early only on a non-finite state (absorbing: reward 0 from then on).
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import os
 from typing import Mapping
 
@@ -115,9 +117,16 @@ class MJCFEnv(Env):
     def reset(self, key, task) -> MJCFState:
         m = self.mj_model
         qpos0 = m.key_qpos[self.keyframe] if self.keyframe >= 0 else m.qpos0
+        qvel0 = m.key_qvel[self.keyframe] if self.keyframe >= 0 else np.zeros(m.nv)
         key_q, key_v = jax.random.split(key)
-        qpos = jnp.asarray(qpos0, jnp.float32) + jax.random.uniform(key_q, (m.nq,), minval=-1, maxval=1) * self.init_noise
-        qvel = jax.random.uniform(key_v, (m.nv,), minval=-1, maxval=1) * self.init_noise
+        noise = lambda k, n: jax.random.uniform(k, (n,), minval=-1, maxval=1) * self.init_noise
+        # noise on the hinge and slide coordinates only (a free or ball joint's quaternion stays one)
+        scalar = np.zeros(m.nq, np.float32)
+        for j in range(m.njnt):
+            if int(m.jnt_type[j]) in (2, 3):
+                scalar[m.jnt_qposadr[j]] = 1.0
+        qpos = jnp.asarray(qpos0, jnp.float32) + scalar * noise(key_q, m.nq)
+        qvel = jnp.asarray(qvel0, jnp.float32) + noise(key_v, m.nv)
         data = device_arrays(self.template).replace(qpos=qpos, qvel=qvel)
         return MJCFState(data=mjx_module().forward(self.model_for(task), data), alive=jnp.ones((), bool))
 
@@ -225,15 +234,22 @@ def _piece(entry: str, mj_model) -> ObsPiece:
 def mjcf(
     xml: str | None = None, n_tasks: int = 8, vary=None, reward=None, observe: tuple = ("qpos", "qvel"),
     horizon: int = 100, gamma: float = 0.99, frame_skip: int = 1, init_noise: float = 0.01, keyframe=None,
-    seed: int = 0, tasks=None, heldout_tasks=None, n_heldout: int = 8,
+    seed: int = 0, tasks=None, heldout_tasks=None, n_heldout: int = 8, xml_sha256: str | None = None,
 ) -> FamilySpec:
     """N tasks of the MJCF model at `xml` (relative paths: from the working directory) differing
     in the quantities of `vary` (name -> `[low, high]`; none: N copies), drawn uniformly
     (seeded) or given as rows `tasks` / `heldout_tasks` (values in sorted-name order). reward:
-    term -> its keys (`REWARDS`); observe: a list of `OBSERVATIONS`. Descriptor: the values."""
+    term -> its keys (`REWARDS`); observe: a list of `OBSERVATIONS`. Descriptor: the values.
+    xml_sha256: the file's digest when the config was written (gensp-train records it); a file
+    that has changed since is refused."""
     if not isinstance(xml, str) or not xml:
         raise ConfigError("family.xml", "give the path of your MJCF file (family.xml=path/to/robot.xml)")
     path = os.path.abspath(os.path.expanduser(xml))
+    if xml_sha256 is not None and os.path.isfile(path):
+        with open(path, "rb") as f:
+            if hashlib.sha256(f.read()).hexdigest() != xml_sha256:
+                raise ConfigError("family.xml", f"{path} has changed since this config was written (its sha256 is "
+                                 "not family.xml_sha256): the run's model is gone")
     mj_model = load_model(path)
     if mj_model.nu == 0:
         raise ConfigError("family.xml", f"{path}: the model has no actuators: nothing to control")
@@ -249,10 +265,11 @@ def mjcf(
     check_range("family.init_noise", init_noise, Range(ge=0))
     vary = dict(vary or {})
     resolved = ov.resolve(mj_model, vary)
-    train, held = ov.task_values(resolved, vary, n_tasks, seed, tasks, heldout_tasks, n_heldout)
+    train, held, ranges = ov.task_values(resolved, vary, n_tasks, seed, tasks, heldout_tasks, n_heldout)
     rewards = tuple(_term(name, values, mj_model) for name, values in sorted(reward.items()))
     pieces = tuple(_piece(e, mj_model) for e in observe)
     env = MJCFEnv(path=path, overrides=resolved, rewards=rewards, pieces=pieces,
                   obs_dim=sum(p.size for p in pieces), act_dim=int(mj_model.nu), horizon=int(horizon),
                   discount=float(gamma), frame_skip=int(frame_skip), init_noise=float(init_noise), keyframe=key_id)
-    return physics_spec(f"mjcf:{os.path.basename(path)}", env, as_float32, [o.name for o in resolved], train, held)
+    return physics_spec(f"mjcf:{os.path.basename(path)}", env, as_float32, [o.name for o in resolved], train, held,
+                        sample_ranges=ranges)

@@ -9,15 +9,18 @@ last). `ATTRIBUTES` lists what each kind allows and the `mjx.Model` entries each
 
 - `body:B.mass` sets B's mass and scales its inertia by the same ratio (a heavier body of the
   same shape and uniform density); subtree masses are recomputed.
-- `body:B.pos_x|pos_y|pos_z`: where B sits in its parent's frame (e.g. where a child link hangs,
-  the parent link's length); `site:S.pos_x|...` likewise for a site (e.g. a reach target).
-- `joint:J.damping|armature|frictionloss` (every dof of J), `joint:J.stiffness`.
+- `body:B.pos_x|pos_y|pos_z`: where B's frame sits in its parent's (e.g. where a child link
+  hangs; the parent's own geom, mass and inertia stay where they are); `site:S.pos_x|...`
+  likewise for a site (e.g. a reach target).
+- `joint:J.damping|armature|frictionloss` (every dof of J), `joint:J.stiffness`; a friction
+  loss only where the model has one (MJX builds its friction constraints from the model's own).
 - `geom:G.friction`: the sliding friction coefficient.
 - `actuator:A.gear`: the first gear entry (the torque or force per unit control).
 
 MuJoCo derives some model fields when it compiles the XML (a geom's inertia from its size, the
-constraint solver's `dof_invweight0`); those are not recomputed here, so sizes of geoms are no
-overridable quantity.
+constraint solver's `dof_invweight0` / `body_invweight0`, `actuator_acc0`); those are not
+recomputed here (they set the softness of contacts and limits, not the smooth dynamics), and
+sizes of geoms are no overridable quantity.
 """
 
 from __future__ import annotations
@@ -132,6 +135,9 @@ def resolve(mj_model, names) -> tuple[FieldOverride, ...]:
         kind, element, attribute = parse_name(name)
         i = element_id(mj_model, kind, element, f"family.vary.{name}")
         field, index = _entries(mj_model, kind, attribute, i)
+        if attribute == "frictionloss" and not np.all(np.ravel(mj_model.dof_frictionloss)[list(index)] > 0):
+            raise ConfigError(f"family.vary.{name}", f"joint {element!r} has no friction loss in the model; MJX "
+                              "builds its friction constraints from the model's own, so give it one > 0 in the XML")
         if kind == "body" and attribute == "mass" and not mj_model.body_mass[i] > 0:
             raise ConfigError(f"family.vary.{name}", f"body {element!r} has no mass in the model; a mass "
                               "override scales its inertia and needs one")
@@ -187,9 +193,9 @@ def apply(model, overrides: tuple[FieldOverride, ...], values: jax.Array, parent
 
 
 def task_values(overrides, vary: Mapping, n_tasks: int, seed: int, tasks, heldout_tasks, n_heldout: int):
-    """(training values `[N, C]`, held-out values `[M, C]`) of the resolved quantities: drawn
-    uniformly from `vary`'s ranges (seeded), or the explicit rows `tasks` / `heldout_tasks`
-    (values in `overrides`' order, i.e. sorted by name)."""
+    """(training values `[N, C]`, held-out values `[M, C]`, the `[(low, high)]` ranges) of the
+    resolved quantities: drawn uniformly from `vary`'s ranges (seeded), or the explicit rows
+    `tasks` / `heldout_tasks` (values in `overrides`' order, i.e. sorted by name)."""
     ranges = check_ranges(overrides, vary)
     out = []
     for field, rows, n, s in (("tasks", tasks, n_tasks, seed), ("heldout_tasks", heldout_tasks, n_heldout, seed + 1)):
@@ -199,7 +205,7 @@ def task_values(overrides, vary: Mapping, n_tasks: int, seed: int, tasks, heldou
             arr = explicit_tasks(field, rows, len(overrides))
             check_tasks(f"family.{field}", arr, overrides)
             out.append(arr)
-    return out[0], out[1]
+    return out[0], out[1], ranges
 
 
 def check_unique(vary: Mapping) -> None:

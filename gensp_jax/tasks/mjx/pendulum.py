@@ -93,4 +93,5 @@ def pendulum(
     held = (sample_tasks(ranges, n_heldout, seed + 1) if heldout_tasks is None
             else explicit_tasks("heldout_tasks", heldout_tasks, 3))
     env = PendulumEnv(horizon=int(horizon), discount=float(gamma), frame_skip=int(frame_skip), start=start)
-    return physics_spec("pendulum", env, pendulum_params, ("mass", "length", "damping"), train, held)
+    return physics_spec("pendulum", env, pendulum_params, ("mass", "length", "damping"), train, held,
+                        sample_ranges=ranges)

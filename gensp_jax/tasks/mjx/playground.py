@@ -83,7 +83,7 @@ def obs_layout(obs, obs_keys) -> tuple[tuple[str, ...] | None, tuple, int]:
     if not isinstance(obs, Mapping):
         if obs_keys is not None:
             raise ConfigError("family.obs_keys", "the env's observation is an array, not a dict: leave it null")
-        return None, (("obs", tuple(obs.shape)),), int(obs.shape[-1])
+        return None, (("obs", tuple(obs.shape)),), math.prod(obs.shape)
     keys = tuple(sorted(obs)) if obs_keys is None else tuple(obs_keys)
     missing = [k for k in keys if k not in obs]
     if missing or not keys:
@@ -114,7 +114,7 @@ def playground_spec(pg_env, name: str, n_tasks: int = 8, vary=None, horizon: int
     vary = dict(vary or {})
     mj_model = pg_env.mj_model
     resolved = ov.resolve(mj_model, vary)
-    train, held = ov.task_values(resolved, vary, n_tasks, seed, tasks, heldout_tasks, n_heldout)
+    train, held, ranges = ov.task_values(resolved, vary, n_tasks, seed, tasks, heldout_tasks, n_heldout)
     # The env's spaces from shapes alone (its `observation_size` traces reset anyway).
     abstract = jax.eval_shape(pg_env.reset, jax.random.PRNGKey(0))
     keys, layout, obs_dim = obs_layout(abstract.obs, obs_keys)
@@ -128,5 +128,5 @@ def playground_spec(pg_env, name: str, n_tasks: int = 8, vary=None, horizon: int
     task_env = BraxTaskEnv(brax_env=pg_env, override=lambda model, task: ov.apply(model, resolved, task, parent),
                            obs_dim=obs_dim, act_dim=int(pg_env.action_size), horizon=steps,
                            discount=float(gamma), model_attr="_mjx_model", obs_keys=keys)
-    spec = physics_spec(name, task_env, as_float32, [o.name for o in resolved], train, held)
+    spec = physics_spec(name, task_env, as_float32, [o.name for o in resolved], train, held, sample_ranges=ranges)
     return dataclasses.replace(spec, obs_layout=layout)
