@@ -29,8 +29,7 @@ from gensp_jax.train.base import Trainer, TrainState, strong_types, without_roll
 from gensp_jax.train.ppo import Collector, Learner, PPOParts, Rollout, split_keys
 from gensp_jax.train.rollout import lane_groups
 
-POPULATIONS = ("generalist", "specialists")
-DR_KEY = 0x0D2  # folded into a run's init key for the domain-randomization generalist's
+DR_KEY = 0x0D2  # folded into a run's init key: the domain-randomization generalist's own key
 
 
 @struct.dataclass
@@ -289,8 +288,9 @@ def _all_finite(tree) -> jax.Array:
 
 
 def member_finite(state: PopulationState) -> dict:
-    """`{"generalist": [] bool, "specialists": [N] bool}` (and `"dr_generalist": [] bool`): whose train state (less the carried
-    rollout's env states, which may hold anything after a termination) is free of NaN and inf."""
+    """`{"generalist": [] bool, "specialists": [N] bool}` (and `"dr_generalist": [] bool`): whose
+    train state (less the carried rollout's env states, which may hold anything after a
+    termination) is free of NaN and inf."""
     state = without_rollout(state)
     out = {"generalist": _all_finite(state.generalist), "specialists": jax.vmap(_all_finite)(state.specialists)}
     if state.dr_generalist is not None:
