@@ -1,5 +1,14 @@
 """gensp_jax: generalist vs specialist policies on task families, measured in JAX.
 
+In a notebook (`gensp_jax.api`):
+
+    result = gensp_jax.train(["experiment=seed_lab"])   # -> Result, in memory (and its run dir)
+    result.generalist.act(obs, 3); result.report; result.curve("generalist/regret")
+    result = gensp_jax.load("runs/...")                 # a finished run
+
+`gensp_jax.train` is both that function (calling the module runs `api.train`) and the package
+of trainers (`gensp_jax.train.diffrollout`, ...).
+
 Public API (shapes in each docstring):
 - tasks: `scalar_linear`, `joint2` -> `FamilySpec(env, train, heldout)`; `TaskFamily`,
   `LinearGaussianEnv`, `LinearParams`, `FAMILIES`; several embodiments in one family:
@@ -22,8 +31,14 @@ Public API (shapes in each docstring):
   `FlatDemos`.
 """
 
+import sys as _sys
+import types as _types
+
+from gensp_jax import api
+from gensp_jax.api import Result, compose, load
 from gensp_jax.deploy import Context, RouterConfig, TaskPolicy, export_policy, route
 from gensp_jax.errors import ConfigError, NonFiniteState
+from gensp_jax.experiment import provenance as _provenance
 from gensp_jax.evaluate import decomposition, per_task_estimates, summarize, task_returns
 from gensp_jax.oracles import linear_baselines, lqr, oracle_returns
 from gensp_jax.policies.networks import PolicyConfig, PolicyNet, head_penalty
@@ -36,7 +51,22 @@ from gensp_jax.train.diffrollout import DiffRolloutConfig, make_diffrollout
 from gensp_jax.sweep_vmap import SweepValues, make_sweep_chunk, pad_family
 from gensp_jax.train.bc import FlatDemos, flatten_demos
 
+
+
+class _TrainPackage(_types.ModuleType):
+    """The `gensp_jax.train` package, callable: `gensp_jax.train(overrides) -> Result`."""
+
+    def __call__(self, config_or_overrides=None, **kwargs):
+        return api.train(config_or_overrides, **kwargs)
+
+
+_sys.modules[__name__ + ".train"].__class__ = _TrainPackage
+_TrainPackage.__call__.__doc__ = api.train.__doc__
+
+__version__ = _provenance.package_version() or "0+unknown"  # "0+unknown": a source tree, not installed
+
 __all__ = [
+    "train", "load", "compose", "Result", "api",
     "FAMILIES", "FamilySpec", "LinearGaussianEnv", "LinearParams", "TaskFamily", "joint2", "EmbodimentEnv", "PaddedEnv",
     "scalar_linear", "PolicyConfig", "PolicyNet", "head_penalty", "PopulationState", "make_chunk",
     "make_population", "vmap_trainer", "Trainer", "TrainState", "make_optimizer", "skip_nonfinite", "DiffRolloutConfig",

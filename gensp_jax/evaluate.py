@@ -26,20 +26,25 @@ PolicyFn = Callable
 
 
 def task_returns(env: Env, policy_fn: PolicyFn, params, family: TaskFamily, key: jax.Array,
-                 n_episodes: int, per_task_params: bool) -> jax.Array:
+                 n_episodes: int, per_task_params: bool, episode: Callable = episode_return,
+                 indices=None) -> jax.Array:
     """Returns `[N, n_episodes]`; task i's episodes use keys split from fold_in(key, i).
 
     per_task_params: params lead with `[N]` (specialists, per-task gains) instead of being
     shared by all tasks (generalist). Each embodiment group (`tasks.embodiment`) is its own
-    vmapped batch.
+    vmapped batch. episode: `episode(env, act, task, task_id, descriptor, key)` of one episode
+    (default its return; `rollout.episode_trajectory` records it), its output `[N,
+    n_episodes, ...]`. indices `[N]`: the tasks' indices in the family they were taken from,
+    which their keys fold in (default 0..N-1), so a subset plays the same episodes.
     """
     n = family.n_tasks
-    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i), n_episodes))(jnp.arange(n))
+    indices = jnp.arange(n) if indices is None else jnp.asarray(indices)
+    keys = jax.vmap(lambda i: jax.random.split(jax.random.fold_in(key, i), n_episodes))(indices)
 
     def one_task(env_g):
         def run(p, task, tid, desc, task_keys):
             act = lambda obs, tid_, desc_, t: policy_fn(p, obs, tid_, desc_, t)
-            return jax.vmap(lambda k: episode_return(env_g, act, task, tid, desc, k))(task_keys)
+            return jax.vmap(lambda k: episode(env_g, act, task, tid, desc, k))(task_keys)
         return run if per_task_params else lambda *rest: run(params, *rest)
 
     per_task = (family.params, family.task_ids, family.descriptor, keys)
@@ -49,6 +54,14 @@ def task_returns(env: Env, policy_fn: PolicyFn, params, family: TaskFamily, key:
 def trainer_policy_fn(act) -> PolicyFn:
     """PolicyFn of a `Trainer.act` (params are a policy `TrainState`; ignores t)."""
     return lambda state, obs, tid, desc, t: act(state, obs, tid, desc)
+
+
+def specialists_on(family: TaskFamily, specialists):
+    """(the specialists' parameters per task of `family`, leaves `[N_family, ...]`: task i is
+    played by specialist `family.task_ids[i]`, the nearest training task's on held-out splits;
+    `family` as they see it: task id 0, their context is none)."""
+    return (jax.tree.map(lambda p: p[family.task_ids], specialists),
+            family.replace(task_ids=jnp.zeros_like(family.task_ids)))
 
 
 def riccati_policy_fn(params, obs, tid, desc, t):

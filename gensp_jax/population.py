@@ -32,6 +32,9 @@ from gensp_jax.train.rollout import lane_groups
 DR_KEY = 0x0D2  # folded into a run's init key: the domain-randomization generalist's own key
 
 
+POPULATIONS = ("generalist", "specialists", "dr_generalist")  # PopulationState's members, in order
+
+
 @struct.dataclass
 class PopulationState:
     """generalist: a `TrainState`; specialists: a `TrainState` whose leaves lead with `[N]`;

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
+from gensp_jax.configs import config_groups
 from gensp_jax.experiment import cli
 from gensp_jax.experiment.config import ConfigError, validate
 from gensp_jax.experiment.build import build
@@ -107,7 +108,7 @@ def test_program_cache_rerun_equals_traced_run(finished_run, tmp_path, cache_dir
     assert [r["timing"]["program_cache"] for r in (hit, traced)] == ["hit", "off"]
     assert first["timing"]["program_cache"] in ("miss", "hit")
     for r in (first, hit, traced):
-        del r["timing"]
+        del r["timing"], r["provenance"]
     assert hit == traced and first == traced
 
 
@@ -201,12 +202,13 @@ def test_bc_expert_run_must_match_the_family(finished_run, tmp_path, capsys, mon
 
 
 def test_config_groups_cover_all_files():
-    groups = cli.config_groups()
-    assert set(groups) == {"family", "policy", "trainer", "experiment"}
+    groups = config_groups()
+    assert set(groups) == {"family", "policy", "trainer", "experiment", "logger"}
+    assert groups["logger"] == ["jsonl", "tensorboard", "wandb"]
     assert {"seed_lab", "joint_lqr"} <= set(groups["experiment"])
 
 
-@pytest.mark.parametrize("name", cli.config_groups()["experiment"])
+@pytest.mark.parametrize("name", config_groups()["experiment"])
 def test_every_experiment_config_validates(name, tmp_path):
     """Every experiment file composes into a valid config (the physics ones train in the slow
     tests and docs/results.md; the linear ones also run in test_every_config_runs)."""

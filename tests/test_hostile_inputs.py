@@ -369,7 +369,7 @@ def test_kill_mid_run_and_a_torn_metrics_line_resume_to_the_uninterrupted_report
     resumed = script("gensp-train", *args, f"run_dir={killed}")
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert script("gensp-train", *args, f"run_dir={whole}").returncode == 0
-    strip = lambda d: {k: v for k, v in json.load(open(d / "report.json")).items() if k != "timing"}
+    strip = lambda d: {k: v for k, v in json.load(open(d / "report.json")).items() if k not in ("timing", "provenance")}
     assert strip(killed) == strip(whole)
     assert [json.loads(line)["step"] for line in open(killed / "metrics.jsonl")] == list(range(2, 301, 2))
 

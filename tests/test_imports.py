@@ -51,6 +51,7 @@ LAYERS = (
     (("gensp_jax.sweep_vmap",), "sweep points in one program (population, evaluate, train)"),
     (("gensp_jax.experiment",), "runs and sweeps: config schema, host loop, run directories, reports, CLIs"),
     (("gensp_jax.deploy",), "finished runs compared, routed, acted with, exported (reads experiment/)"),
+    (("gensp_jax.api",), "the notebook API: train / load -> Result (experiment/ and deploy/ under one call)"),
     (("gensp_jax",), "the top-level facade `gensp_jax/__init__` only: nothing inside imports it"),
 )
 
@@ -70,6 +71,10 @@ DEFERRED_IMPORTS = {
     "onnx": "optional (the export extra); only ONNX export, and its absence is reported, not fatal",
     "onnxruntime": "optional (the export extra), ~0.05 s; only the ONNX parity check",
     "mujoco_playground": "optional (the playground extra), ~2-3 s; only family=playground",
+    "tensorboardX": "~0.3 s; only a run with logger=tensorboard (and tests reading its event files)",
+    "wandb": "optional (the wandb extra), ~1 s; only a run with logger=wandb",
+    "mediapy": "optional (the video extra); only where gensp-render writes a video file",
+    "imageio_ffmpeg": "optional (the video extra); its bundled ffmpeg binary, only where an mp4 is written",
 }
 # Modules allowed to import by name at run time, each with why: what they import is a user's
 # module, which no check of this package's source could see.

@@ -452,8 +452,9 @@ def test_dr_generalist_beside_the_two_populations(tmp_path):
     assert gain["mean"] == pytest.approx(gen["mean"] - dr["mean"], abs=1e-9)
     assert on["budget"]["env_steps_dr_generalist"] == on["budget"]["env_steps_generalist"]
     rows = [json.loads(line) for line in (tmp_path / "True" / "metrics.jsonl").read_text().splitlines()]
-    assert all("dr_generalist" in r for r in rows) and all("dr_generalist" not in json.loads(line) for line in
-                                                           (tmp_path / "False" / "metrics.jsonl").read_text().splitlines())
+    assert all("dr_generalist/mean_return" in r for r in rows)
+    assert not any(k.startswith("dr_generalist/") for line in (tmp_path / "False" / "metrics.jsonl").read_text().splitlines()
+                   for k in json.loads(line))
     held = evaluate_run(str(tmp_path / "True"), "heldout", 8)  # restored from its checkpoint
     assert len(held["populations"]["dr_generalist"]["per_task"]) == 4 and "context_gain" in held
     old = {k: v for k, v in lab_config("x").items() if k != "populations"}

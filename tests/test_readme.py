@@ -111,3 +111,15 @@ def test_own_robot_playground_route_runs_as_written(tmp_path):
     (report,) = run_as_written(own_robot_command("family=playground"), tmp_path)
     assert report["family"] == "playground:CartpoleBalance" and report["n_tasks"] == 4
     assert report["obs_layout"] == [{"key": "obs", "shape": [5]}]
+
+
+def test_notebook_example_runs(tmp_path, monkeypatch):
+    """The README's notebook block as written (in a scratch working directory)."""
+    (example,) = code_blocks(section("In a notebook"), "python")
+    monkeypatch.chdir(tmp_path)
+    namespace = {"__name__": "readme_notebook"}
+    with contextlib.redirect_stdout(io.StringIO()):
+        exec(compile(example, "README.md:In a notebook", "exec"), namespace)
+    result, again = namespace["result"], namespace["again"]
+    assert result.report == again.report and namespace["u"].shape == (1,) and namespace["U"].shape == (2, 1)
+    assert len(namespace["steps"]) == len(result.metrics) == 100 // 20

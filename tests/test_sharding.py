@@ -181,7 +181,7 @@ def test_train_on_a_mesh_compiles_once_and_restores_on_one_device(trained, tmp_p
     assert [r["step"] for r in rows] == [2, 4]
     # The first chunk of the run is the fixture's chunk on the same mesh.
     gen = jax.device_get(runs["2x2"].metrics["generalist"]["mean_return"])
-    assert rows[0]["generalist"]["mean_return"] == pytest.approx(float(np.mean(gen)), rel=1e-6)
+    assert rows[0]["generalist/mean_return"] == pytest.approx(float(np.mean(gen)), rel=1e-6)
     exp, state, step, _ = restore_run(run_dir)  # default: onto one device
     assert step == 4 and exp.layout.n_devices == 1
     assert all(len(x.sharding.device_set) == 1 for x in jax.tree.leaves(state))

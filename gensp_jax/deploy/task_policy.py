@@ -170,9 +170,18 @@ class TaskPolicy:
     @classmethod
     def from_experiment(cls, exp, state, kind: str = "generalist", use_specialist=None) -> "TaskPolicy":
         """From a built `Experiment` and its `PopulationState` (`restore_run`). `kind` generalist
-        or specialists routes every task to one population; `use_specialist [N]` routes per task."""
+        or specialists routes every task to one population; `use_specialist [N]` routes per task;
+        `dr_generalist` is the run's domain-randomization generalist in the generalist's place
+        (context `none`: it reads neither task id nor descriptor)."""
+        if kind == "dr_generalist":
+            if state.dr_generalist is None:
+                raise ValueError("kind: dr_generalist, but this run trained none (populations.dr_generalist)")
+            exp = dataclasses.replace(exp, generalist=exp.dr_generalist)
+            state = state.replace(generalist=state.dr_generalist)
+            kind = "generalist"
         if kind not in KINDS[:2] and use_specialist is None:
-            raise ValueError(f"kind: unknown {kind!r}; allowed: generalist, specialists (or give use_specialist)")
+            raise ValueError(f"kind: unknown {kind!r}; allowed: generalist, specialists, dr_generalist (or give "
+                             "use_specialist)")
         family, env = exp.spec.train, exp.spec.env
         loc, scale = descriptor_scaling(family.raw_descriptor)
         check_descriptor_scaling(family, loc, scale)

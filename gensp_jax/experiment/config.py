@@ -24,7 +24,7 @@ from gensp_jax.train.ppo import ADV_NORMS, LOG_STDS, PPOConfig
 TRAINERS = {"diffrollout": DiffRolloutConfig, "ppo": PPOConfig, "bc": BCConfig, "bc_rl": BCRLConfig}
 BUDGET_MODES = ("matched_per_task", "matched_total")
 TOP_LEVEL_KEYS = ("name", "seed", "run_dir", "family", "policy", "trainer", "budget", "populations", "run", "eval",
-                  "mesh", "hydra")
+                  "mesh", "logger", "hydra")
 SPLITS = ("train", "heldout")
 
 
@@ -90,6 +90,53 @@ class PopulationsConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class TensorBoardConfig:
+    dir: str | None = None  # None: RUN_DIR/tensorboard
+
+
+WANDB_MODES = ("online", "offline", "disabled")
+
+
+@dataclasses.dataclass(frozen=True)
+class WandbConfig:
+    project: str = "gensp_jax"
+    entity: str | None = None
+    group: str | None = None
+    tags: tuple = ()
+    mode: str = "online"
+    dir: str | None = None  # None: RUN_DIR
+
+
+@dataclasses.dataclass(frozen=True)
+class LoggerConfig:
+    """Where each chunk's metrics row goes besides `RUN_DIR/metrics.jsonl` (always written: plots
+    and resume read it): TensorBoard, Weights & Biases (None: not used). Host-only: not part of
+    a run's training identity."""
+
+    tensorboard: TensorBoardConfig | None = None
+    wandb: WandbConfig | None = None
+
+
+def _logger(values) -> LoggerConfig:
+    """The `logger` group: keys `jsonl`, `tensorboard`, `wandb` (one per selected option:
+    `logger=[tensorboard,wandb]`)."""
+    if values is None:
+        return LoggerConfig()
+    if not isinstance(values, Mapping):
+        raise ConfigError("logger", f"must be a mapping of loggers, got {values!r}")
+    allowed = ("jsonl", "tensorboard", "wandb")
+    for key in values:
+        if key not in allowed:
+            raise ConfigError(f"logger.{key}", f"unknown logger; allowed: {', '.join(allowed)}")
+    sub = lambda cls, key: None if key not in values else _dataclass_from(cls, f"logger.{key}", values[key] or {},
+                                                                          skip=())
+    out = LoggerConfig(tensorboard=sub(TensorBoardConfig, "tensorboard"), wandb=sub(WandbConfig, "wandb"))
+    if out.wandb is not None:
+        _choice("logger.wandb.mode", out.wandb.mode, WANDB_MODES)
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
 class ExperimentConfig:
     name: str
     seed: int
@@ -105,6 +152,7 @@ class ExperimentConfig:
     mesh: MeshConfig = MeshConfig()
     populations: PopulationsConfig = PopulationsConfig()
     train_distribution: str = "uniform"
+    logger: LoggerConfig = LoggerConfig()
 
 
 def _is_int(v) -> bool:
@@ -338,6 +386,7 @@ def validate(cfg: Mapping, allow_targets: bool = False) -> ExperimentConfig:
         family_kwargs=family_kwargs, policy=_policy(cfg["policy"]), trainer_name=trainer_name,
         trainer=trainer, budget=_budget(cfg["budget"], n_tasks), run=run, eval=evaluation,
         mesh=mesh_config(cfg.get("mesh") or {}), populations=populations, train_distribution=distribution,
+        logger=_logger(cfg.get("logger")),
     )
 
 
@@ -363,7 +412,7 @@ def pin_files(config: Mapping) -> dict:
 
 # Keys whose change does not change the numbers a resumed run produces (a different mesh
 # changes them only to float rounding: the order of the cross-device sums).
-RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra", "mesh")
+RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra", "mesh", "logger")
 
 
 def training_identity(cfg: Mapping) -> dict:

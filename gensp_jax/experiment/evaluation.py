@@ -14,7 +14,6 @@ import json
 import os
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from gensp_jax import evaluate as ev
@@ -41,8 +40,7 @@ def _returns(gen_act, spec_act, dr_act, env, name, oracle, episodes, train, fami
     its context is none; the domain-randomization generalist (`dr_act`, None: not trained) on the
     same episodes. n_train: the point's real training tasks when `train` is padded (a sweep
     group); None: all of them."""
-    spec_states = jax.tree.map(lambda p: p[family.task_ids], specialists)
-    spec_family = family.replace(task_ids=jnp.zeros_like(family.task_ids))
+    spec_states, spec_family = ev.specialists_on(family, specialists)
     G_gen = ev.task_returns(env, ev.trainer_policy_fn(gen_act), gen_state, family, key,
                             episodes, per_task_params=False)
     G_spec = ev.task_returns(env, ev.trainer_policy_fn(spec_act), spec_states, spec_family,

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from gensp_jax import evaluate as ev
 from gensp_jax import sharding
 from gensp_jax import sweep_vmap as sv
 from gensp_jax.errors import ConfigError, NonFiniteState
@@ -29,8 +30,11 @@ from gensp_jax.experiment.build import Experiment, build_trainers, program_cache
 from gensp_jax.experiment.checkpoint import Checkpointer
 from gensp_jax.experiment.config import ExperimentConfig
 from gensp_jax.experiment.evaluation import evaluate_points, evaluation_program, stated_budget, write_report
-from gensp_jax.experiment.rundir import (RunLock, append_metrics, check_resumable, created_dirs, read_metrics,
-                                        write_metrics, write_text)
+from gensp_jax.experiment.loggers import run_loggers
+from gensp_jax.experiment.provenance import provenance as provenance_of
+from gensp_jax.experiment.provenance import stamped
+from gensp_jax.experiment.rundir import RunLock, check_resumable, created_dirs, read_metrics, write_metrics, write_text
+from gensp_jax.oracles import oracle_returns
 from gensp_jax.population import make_chunk, make_flat_bc, make_population, member_finite
 from gensp_jax.train import bc
 
@@ -125,33 +129,83 @@ def _returns_mean(x, axis=None):
         return np.nanmean(x, axis=axis)
 
 
-def chunk_metrics(step: int, metrics) -> dict:
-    """One metrics.jsonl line from a chunk's stacked metrics (means over the chunk)."""
+@dataclasses.dataclass(frozen=True)
+class RowContext:
+    """What turns a chunk's metrics into a metrics row: the env steps of one update (all
+    populations), whether the trainer has returns (pure BC has none), and the family's exact
+    oracle `J* [N]` with the task weights rho `[N]` (None without one: no regret columns)."""
+
+    env_steps_per_update: int
+    returns: bool
+    oracle_J: np.ndarray | None
+    weights: np.ndarray
+
+
+def row_context(exp: Experiment) -> RowContext:
+    spec, family = exp.spec, exp.train_family
+    kind, J = ev.oracle_values(spec, family, oracle_returns(spec, family) if ev.oracle_kind(spec) == "lqr" else None)
+    budget = stated_budget(exp)
+    weights = np.asarray(family.weights, np.float64)
+    return RowContext(env_steps_per_update=budget["env_steps_total"] // exp.cfg.trainer.updates,
+                      returns=exp.cfg.trainer_name != "bc",
+                      oracle_J=None if J is None else np.asarray(jax.device_get(J), np.float64),
+                      weights=weights / weights.sum())
+
+
+def _population_row(name: str, m: dict, ctx: RowContext, per_task) -> dict:
+    """`name/loss`, `name/grad_norm`, `name/nonfinite`, `name/param_norm`; with returns,
+    `name/mean_return` and, given `per_task [N]` returns, `name/task_i/return`; with an oracle,
+    `name/regret` (rho-weighted over the tasks, like the report's) and `name/task_i/regret`."""
+    row = {f"{name}/loss": float(np.mean(m["loss"])), f"{name}/grad_norm": float(np.mean(m["grad_norm"]))}
+    if "param_norm" in m:  # trainers that log it (differentiable rollouts)
+        row[f"{name}/param_norm"] = float(np.mean(m["param_norm"]))
+    if not ctx.returns:
+        return row
+    row[f"{name}/mean_return"] = float(_returns_mean(m["mean_return"]))
+    if per_task is None:
+        return row
+    row.update({f"{name}/task_{i}/return": float(r) for i, r in enumerate(per_task)})
+    if ctx.oracle_J is not None:
+        regret = ctx.oracle_J - per_task
+        seen = np.isfinite(regret)
+        row[f"{name}/regret"] = float(np.sum((ctx.weights * regret)[seen]) / np.sum(ctx.weights[seen])) if seen.any() \
+            else float("nan")
+        row.update({f"{name}/task_{i}/regret": float(r) for i, r in enumerate(regret)})
+    return row
+
+
+def chunk_metrics(step: int, metrics, ctx: RowContext, wall_s: float, chunk_s: float, chunk_updates: int) -> dict:
+    """One metrics row of flat keys from a chunk's stacked metrics (means over the chunk):
+    `step` (updates done), `env_steps` (all populations'), `wall_s` (training seconds since the
+    run started, over resumes), `updates_per_s` (this chunk's), then per population
+    (`_population_row`): the generalist's per-task returns from its batch, each specialist's
+    its own, the DR generalist's mean only (it plays drawn tasks)."""
     gen, spec = metrics["generalist"], metrics["specialists"]
-    row = {
-        "step": step,
-        "generalist": {"loss": float(np.mean(gen["loss"])), "mean_return": float(_returns_mean(gen["mean_return"])),
-                       "grad_norm": float(np.mean(gen["grad_norm"])), "nonfinite": int(np.sum(gen["nonfinite"]))},
-        "specialists": {"loss": float(np.mean(spec["loss"])), "mean_return": float(_returns_mean(spec["mean_return"])),
-                        "per_task_return": [float(x) for x in _returns_mean(spec["mean_return"], axis=0)],
-                        "grad_norm": float(np.mean(spec["grad_norm"])),
-                        "nonfinite": [int(x) for x in np.sum(spec["nonfinite"], axis=0)]},
-    }
-    if "param_norm" in gen:  # trainers that log it (differentiable rollouts)
-        row["generalist"]["param_norm"] = float(np.mean(gen["param_norm"]))
-        row["specialists"]["param_norm"] = float(np.mean(spec["param_norm"]))
+    row = {"step": step, "env_steps": step * ctx.env_steps_per_update, "wall_s": wall_s,
+           "updates_per_s": chunk_updates / max(chunk_s, 1e-9)}
+    gen_tasks = _returns_mean(gen["task_return"], axis=0) if "task_return" in gen else None
+    row.update(_population_row("generalist", gen, ctx, gen_tasks))
+    row["generalist/nonfinite"] = int(np.sum(gen["nonfinite"]))
+    row.update(_population_row("specialists", spec, ctx, _returns_mean(spec["mean_return"], axis=0)))
+    nonfinite = np.sum(spec["nonfinite"], axis=0)
+    row["specialists/nonfinite"] = int(np.sum(nonfinite))
+    row.update({f"specialists/task_{i}/nonfinite": int(x) for i, x in enumerate(nonfinite)})
     dr = metrics.get("dr_generalist")
     if dr is not None:
-        row["dr_generalist"] = {"loss": float(np.mean(dr["loss"])), "mean_return": float(_returns_mean(dr["mean_return"])),
-                                "grad_norm": float(np.mean(dr["grad_norm"])), "nonfinite": int(np.sum(dr["nonfinite"]))}
+        row.update(_population_row("dr_generalist", dr, ctx, None))
+        row["dr_generalist/nonfinite"] = int(np.sum(dr["nonfinite"]))
     return row
 
 
 def point_metrics(metrics, i: int, n_tasks: int) -> dict:
     """Point i's chunk metrics (its first `n_tasks` specialists) from a group's `[P, ...]` ones."""
     spec = lambda x: x[i, ..., :n_tasks]
-    return {"generalist": jax.tree.map(lambda x: x[i], metrics["generalist"]),
-            "specialists": jax.tree.map(spec, metrics["specialists"]),
+    spec_metrics = {k: v for k, v in metrics["specialists"].items() if k != "task_return"}  # each plays one task
+    gen = jax.tree.map(lambda x: x[i], metrics["generalist"])
+    if "task_return" in gen:  # [k, N_max] of a padded family
+        gen = {**gen, "task_return": gen["task_return"][..., :n_tasks]}
+    return {"generalist": gen,
+            "specialists": jax.tree.map(spec, spec_metrics),
             "finite": {"generalist": metrics["finite"]["generalist"][i],
                        "specialists": spec(metrics["finite"]["specialists"])}}
 
@@ -259,7 +313,7 @@ def writing(points):
 
 def train_points(group: Group, exps: list, *, stop: StopRequested, log=print, plotter=None,
                  splits=("train",), state_dir: str | None = None, label: str | None = None,
-                 t_start: float | None = None) -> list[dict]:
+                 t_start: float | None = None, provenance: dict | None = None) -> list[dict]:
     """Train (or resume) a group's points and write their run directories; returns each
     point's report (`"status": "interrupted"` if a signal stopped the group early, during
     training or the final evaluation: the last update is checkpointed either way).
@@ -267,8 +321,10 @@ def train_points(group: Group, exps: list, *, stop: StopRequested, log=print, pl
     One point checkpoints in its run directory; a group of several checkpoints its stacked
     state in `state_dir` and each point's own state in its run directory when it finishes.
     `splits`: the splits evaluated (`report.json`; `report_heldout.json`). `label`: log a line
-    per chunk under this name (sweeps)."""
+    per chunk under this name (sweeps). `provenance`: the reports' (`provenance.provenance`;
+    default: this process's, without overrides)."""
     t_start = time.perf_counter() if t_start is None else t_start
+    prov = provenance_of() if provenance is None else provenance
     points, single = group.points, len(group.points) == 1
     primary = sharding.is_primary()
     rep = exps[0]
@@ -296,57 +352,63 @@ def train_points(group: Group, exps: list, *, stop: StopRequested, log=print, pl
         log(f"resuming {where if single else 'group ' + group.gid} from update {step}")
     else:
         state, step = program.fresh(), 0
+    wall_s = [0.0] * len(points)  # training seconds before this session (the last kept row's)
     if primary:
-        for p in points:
+        for j, p in enumerate(points):
             os.makedirs(p.run_dir, exist_ok=True)
             rows = read_metrics(p.run_dir, up_to_step=step)
             write_text(os.path.join(p.run_dir, "config.json"), json.dumps(p.config, indent=1))
             write_metrics(p.run_dir, rows)
-    chunk = program.compile(state)  # the group's one training compile
-    compile_s = time.perf_counter() - t0
-    # Shapes only (one device, like the evaluation), taken before the loop donates the buffers.
-    shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state)
-    with ThreadPoolExecutor(1) as pool:  # the evaluation compiles while training runs
-        evals = {s: pool.submit(evaluation_program, rep if single else exps, shapes, s) for s in splits}
-        try:
-            state, step, done, train_s, n_compiles = _loop(group, exps, state, step, chunk, program, ckpt, stop,
-                                                           log, label)
-        finally:
-            ckpt.close()
-        steps = sum(stated_budget(e)["env_steps_total"] // e.cfg.trainer.updates for e in exps) * (step - done)
-        timing = {"train_s": train_s, "compile_s": compile_s, "env_steps_per_s": steps / max(train_s, 1e-9),
-                  "n_train_compiles": 1 + n_compiles, "program_cache": program.status(chunk),
-                  "points_in_program": len(points)}
-        interrupted = lambda: [{"status": "interrupted", "signal": stop.signum, "step": step,
-                                "timing": timing}] * len(points)
-        if stop.signum is not None and step < cfg.trainer.updates:
-            log(f"\nsignal {stop.signum}: checkpointed update {step} in {where}; run the same command to resume")
+            wall_s[j] = float(rows[-1].get("wall_s", 0.0)) if rows else 0.0
+    with run_loggers(points, exps, step, primary) as loggers:  # before the compile: a refusal costs none
+        chunk = program.compile(state)  # the group's one training compile
+        compile_s = time.perf_counter() - t0
+        # Shapes only (one device, like the evaluation), taken before the loop donates the buffers.
+        shapes = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=x.weak_type), state)
+        with ThreadPoolExecutor(1) as pool:  # the evaluation compiles while training runs
+            evals = {s: pool.submit(evaluation_program, rep if single else exps, shapes, s) for s in splits}
+            try:
+                state, step, done, train_s, n_compiles = _loop(group, exps, state, step, chunk, program, ckpt, stop,
+                                                               log, label, loggers, wall_s)
+            finally:
+                ckpt.close()
+            steps = sum(stated_budget(e)["env_steps_total"] // e.cfg.trainer.updates for e in exps) * (step - done)
+            timing = {"train_s": train_s, "compile_s": compile_s, "env_steps_per_s": steps / max(train_s, 1e-9),
+                      "n_train_compiles": 1 + n_compiles, "program_cache": program.status(chunk),
+                      "points_in_program": len(points)}
+            interrupted = lambda: [{"status": "interrupted", "signal": stop.signum, "step": step,
+                                    "timing": timing}] * len(points)
+            if stop.signum is not None and step < cfg.trainer.updates:
+                log(f"\nsignal {stop.signum}: checkpointed update {step} in {where}; run the same command to resume")
+                return interrupted()
+            t_eval = time.perf_counter()
+            reports = {s: evaluate_points(rep if single else exps, state, s, evals[s].result()) for s in splits}
+            timing["eval_s"] = time.perf_counter() - t_eval  # with any wait for its compile
+        if stop.signum is not None:
+            log(f"\nsignal {stop.signum} during the final evaluation: update {step} is checkpointed in {where}; "
+                "run the same command to evaluate it")
             return interrupted()
-        t_eval = time.perf_counter()
-        reports = {s: evaluate_points(rep if single else exps, state, s, evals[s].result()) for s in splits}
-        timing["eval_s"] = time.perf_counter() - t_eval  # with any wait for its compile
-    if stop.signum is not None:
-        log(f"\nsignal {stop.signum} during the final evaluation: update {step} is checkpointed in {where}; "
-            "run the same command to evaluate it")
-        return interrupted()
     timing["total_s"] = time.perf_counter() - t_start
     out = []
     for i, (p, e) in enumerate(zip(points, exps)):
         out.append(_write_point(p, e, state if single else sv.unstack_state(state, i, e.train_family.n_tasks),
                                 step, {s: r[i] for s, r in reports.items()}, timing, single, plotter, log,
-                                None if single else {"group": group.gid, "path": group.kind}))
+                                None if single else {"group": group.gid, "path": group.kind}, prov))
     return out
 
 
-def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, ckpt, stop, log, label):
-    """The chunks from `step` on: -> (state, step, first update of this session, train seconds,
-    compiles inside the loop)."""
+def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, ckpt, stop, log, label, loggers,
+          wall_s: list):
+    """The chunks from `step` on, each point's metrics row to its `loggers` (`wall_s`: its
+    training seconds before this session): -> (state, step, first update of this session,
+    train seconds, compiles inside the loop)."""
     points, single = group.points, len(group.points) == 1
     cfg, k = exps[0].cfg, exps[0].cfg.run.chunk_updates
     primary = sharding.is_primary()
     n_chunks, done = cfg.trainer.updates // k, step // k
     names = [None] if single else [p.name for p in points]
-    t0 = time.perf_counter()
+    contexts = [row_context(e) for e in exps]
+    t0 = t_chunk = time.perf_counter()
     bar = tqdm(total=n_chunks, initial=done, disable=not (cfg.run.progress and primary), unit="chunk",
                desc=cfg.name if single else label, leave=False)
     with count_compiles() as n_compiles:
@@ -356,13 +418,16 @@ def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, c
             m = jax.device_get(metrics)
             per_point = [m] if single else [point_metrics(m, i, e.train_family.n_tasks) for i, e in enumerate(exps)]
             check_finite_chunk(per_point, names, step, ckpt)
-            rows = [chunk_metrics(step, pm) for pm in per_point]
+            now = time.perf_counter()
+            rows = [chunk_metrics(step, pm, ctx, w + now - t0, now - t_chunk, k)
+                    for pm, ctx, w in zip(per_point, contexts, wall_s)]
+            t_chunk = now
             if primary:
-                for p, row in zip(points, rows):
-                    append_metrics(p.run_dir, row)
+                for logger, row in zip(loggers, rows):
+                    logger.log(row)
             bar.update(1)
-            bar.set_postfix(gen=f"{rows[0]['generalist']['mean_return']:.4f}",
-                            spec=f"{rows[0]['specialists']['mean_return']:.4f}")
+            shown = "mean_return" if contexts[0].returns else "loss"
+            bar.set_postfix(gen=f"{rows[0]['generalist/' + shown]:.4f}", spec=f"{rows[0]['specialists/' + shown]:.4f}")
             if label is not None:
                 log(f"  {label}: update {step}/{cfg.trainer.updates}")
             last = c + 1 == n_chunks
@@ -376,7 +441,7 @@ def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, c
 
 
 def _write_point(point: Point, exp: Experiment, state, step: int, reports: dict, timing: dict, single: bool,
-                 plotter, log, sweep: dict | None) -> dict:
+                 plotter, log, sweep: dict | None, prov: dict) -> dict:
     """A finished point's run directory: its own checkpoint (a group's point), reports, plots."""
     if not sharding.is_primary():
         return {**reports["train"], "status": "finished", "step": step, "timing": timing}
@@ -387,10 +452,12 @@ def _write_point(point: Point, exp: Experiment, state, step: int, reports: dict,
     budget = stated_budget(exp)
     report = {**reports["train"], "status": "finished", "step": step, "budget": budget,
               "trainer": exp.cfg.trainer_name, "timing": {**timing, "env_steps": budget["env_steps_total"]}}
+    report = stamped(report, prov)
     if sweep is not None:
         report["sweep"] = sweep
     if "heldout" in reports:
-        held = {**reports["heldout"], "status": "evaluated", "step": step, "trainer": exp.cfg.trainer_name}
+        held = stamped({**reports["heldout"], "status": "evaluated", "step": step, "trainer": exp.cfg.trainer_name},
+                       prov)
         write_report(point.run_dir, "report_heldout.json", held)
     if exp.cfg.run.plots and plotter is not None:
         try:

@@ -319,8 +319,27 @@ def read_metrics(run_dir: str, up_to_step: int | None = None) -> list[dict]:
             raise ConfigError("run_dir", f"{path} line {i + 1} is not JSON; the metrics file is damaged") from None
         if not isinstance(row, dict) or not isinstance(row.get("step"), int):
             raise ConfigError("run_dir", f"{path} line {i + 1} is not a metrics row")
-        rows.append(row)
+        rows.append(flat_row(row))
     return [r for r in rows if up_to_step is None or r["step"] <= up_to_step]
+
+
+def flat_row(row: dict) -> dict:
+    """A metrics row with flat keys (`generalist/task_3/return`): rows of runs written before
+    the keys were flat (nested per population, per-task lists) are converted; flat ones pass."""
+    out = {}
+    for key, value in row.items():
+        if not isinstance(value, dict):
+            out[key] = value
+            continue
+        for name, v in value.items():
+            if isinstance(v, list):
+                what = {"per_task_return": "return"}.get(name, name)
+                out.update({f"{key}/task_{i}/{what}": x for i, x in enumerate(v)})
+                if name == "nonfinite":
+                    out[f"{key}/nonfinite"] = sum(v)
+            else:
+                out[f"{key}/{name}"] = v
+    return out
 
 
 def write_metrics(run_dir: str, rows: list[dict]) -> None:

@@ -36,8 +36,10 @@ from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import sweep_report
 from gensp_jax.experiment.build import build_family, build_points
 from gensp_jax.experiment.config import ExperimentConfig, pin_files, training_identity, validate
+from gensp_jax.experiment.loggers import check_loggers
 from gensp_jax.experiment.loop import Group, Point, StopRequested, enable_compilation_cache, train_points, writing
 from gensp_jax.experiment.plots import PlotWorker
+from gensp_jax.experiment.provenance import provenance
 from gensp_jax.experiment.rundir import check_resumable, write_text
 from gensp_jax.train import bc
 
@@ -291,11 +293,14 @@ def run_sweep(sweep_dir: str, overrides: Sequence[str], path: str = "auto", log=
     (`sweep_report.json` and plots, `sweep_report.write_study`)."""
     t0 = time.perf_counter()
     points = make_points(sweep_dir, overrides)
+    for p in points:
+        check_loggers(p.cfg)
     enable_compilation_cache(points[0].cfg.run.compilation_cache)
     groups = plan(points, path)
     line = describe_plan(groups, path)
     log(line)
     os.makedirs(sweep_dir, exist_ok=True)
+    prov = provenance(list(overrides))
     summary = {"overrides": list(overrides), "path": line, "requested_path": path,
                "n_points": len(points), "groups": [
                    {"id": g.gid, "kind": g.kind, "n_max": g.n_max, "n_records": g.n_records,
@@ -316,7 +321,7 @@ def run_sweep(sweep_dir: str, overrides: Sequence[str], path: str = "auto", log=
             g = g if len(todo) == len(g.points) else dataclasses.replace(
                 g, points=todo, kind=g.kind if len(todo) > 1 else "single")
             log(f"group {k + 1}/{len(groups)} ({g.kind}): {len(todo)} point(s) to train")
-            status = run_group(g, sweep_dir, stop, log)
+            status = run_group(g, sweep_dir, stop, log, prov)
             if status != "finished":
                 break
     summary.update(status=status, wall_s=time.perf_counter() - t0)
@@ -329,9 +334,10 @@ def run_sweep(sweep_dir: str, overrides: Sequence[str], path: str = "auto", log=
     return summary
 
 
-def run_group(group: Group, sweep_dir: str, stop, log) -> str:
+def run_group(group: Group, sweep_dir: str, stop, log, prov: dict | None = None) -> str:
     """Train a group's points (`loop.train_points`: one compiled program), evaluate both splits
-    and write each point's run directory. Returns "finished" or "interrupted"."""
+    and write each point's run directory (`prov`: the reports' provenance). Returns "finished"
+    or "interrupted"."""
     t_start = time.perf_counter()
     exps = build_points([p.cfg for p in group.points])
     build_s = time.perf_counter() - t_start
@@ -339,7 +345,7 @@ def run_group(group: Group, sweep_dir: str, stop, log) -> str:
     with writing(group.points):
         reports = train_points(group, exps, stop=stop, log=log, plotter=PlotWorker(), splits=splits,
                                state_dir=os.path.join(sweep_dir, GROUPS_DIR, group.gid),
-                               label=f"group {group.gid}", t_start=t_start)
+                               label=f"group {group.gid}", t_start=t_start, provenance=prov)
     if reports[0]["status"] != "finished":
         return "interrupted"
     t = reports[0]["timing"]

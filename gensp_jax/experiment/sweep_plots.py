@@ -6,6 +6,10 @@ stay positive; cells with a non-positive value fall back to the arithmetic mean 
   C sqrt(dN/n) and C sqrt(d/n) curves.
 - `regret_vs_n.png`: regret vs n at several N (log-log), with the fitted curves.
 - `worst_vs_mean.png` (problem 5): regret of the mean and of the worst task vs N.
+
+A panel is drawn only for a value with at least two points to join; a sweep of one n (or one N)
+draws its regret against the other variable instead and says so in the title. Cells with
+a non-positive value are left off the log axes, and each panel says how many.
 - `heldout_vs_param.png`: held-out regret vs the task parameter at several N, training range
   shaded (interpolation inside, extrapolation outside).
 """
@@ -15,6 +19,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
+
+from gensp_jax.experiment.plots import _plt, legend_outside, save, wrap
 
 POPS = ("generalist", "specialists")
 COLORS = {"generalist": "C0", "specialists": "C3"}
@@ -28,21 +34,27 @@ def feature(pop: str, d: float, N, n):
     return np.sqrt(d * N / n) if pop == "specialists" else np.sqrt(d / n)
 
 
-def _plt():
-    import matplotlib
+def _band(ax, x, stats, color, label, ls="-o") -> int:
+    """Seed statistics `stats` against `x` as a line with a 95% band, on a log axis: cells whose
+    value is not positive are left out -> how many were."""
+    m = np.array([s.get("gmean", s["mean"]) for s in stats], np.float64)
+    lo = np.array([s.get("g_lo", s["mean"] - s["ci95"]) for s in stats], np.float64)
+    hi = np.array([s.get("g_hi", s["mean"] + s["ci95"]) for s in stats], np.float64)
+    ok = np.isfinite(m) & (m > 0)
+    if ok.any():
+        ax.plot(x[ok], m[ok], ls, color=color, label=label, ms=4)
+        if ok.sum() > 1:
+            ax.fill_between(x[ok], np.maximum(lo[ok], 1e-3 * m[ok]), hi[ok], color=color, alpha=0.2, lw=0)
+        else:  # one cell: its interval as an error bar (a band of one x is invisible)
+            ax.errorbar(x[ok], m[ok], yerr=[m[ok] - np.maximum(lo[ok], 1e-3 * m[ok]), hi[ok] - m[ok]], fmt="none",
+                        ecolor=color, capsize=3, lw=1)
+    return int((~ok).sum())
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    return plt
-
-
-def _band(ax, x, stats, color, label, ls="-o"):
-    m = np.array([s.get("gmean", s["mean"]) for s in stats])
-    lo = np.array([s.get("g_lo", s["mean"] - s["ci95"]) for s in stats])
-    hi = np.array([s.get("g_hi", s["mean"] + s["ci95"]) for s in stats])
-    ax.plot(x, m, ls, color=color, label=label, ms=4)
-    ax.fill_between(x, np.maximum(lo, 1e-3 * np.abs(m)), hi, color=color, alpha=0.2, lw=0)
+def _note_dropped(ax, dropped: int) -> None:
+    if dropped:
+        ax.text(0.02, 0.02, f"{dropped} cell(s) with regret <= 0 not drawn (log axis)", transform=ax.transAxes,
+                fontsize=7, color="0.3")
 
 
 def _pick(values, k=4):
@@ -53,93 +65,121 @@ def _pick(values, k=4):
     return [values[i] for i in idx]
 
 
-def _regret_panels(study, x: str, panel: str):
-    """One panel per value of `panel` ("N" or "n", up to 4 picked), each with both populations'
-    regret against `x` (bands over seeds) -> (plt, fig, [(ax, panel value, x values)])."""
+AXIS = {"N": "number of tasks N", "n": "data budget n"}
+
+
+def _regret_panels(study, x: str, panel: str, width=4.2):
+    """One panel per value of `panel` ("N" or "n", up to 4 picked) holding at least two values of
+    `x`, each with both populations' regret against `x` (bands over seeds); where no value of
+    `panel` has two, one panel against the other variable instead (a sweep of one N or one n)
+    -> (plt, fig, [(ax, panel value, x values)], x, panel)."""
     plt = _plt()
     cells = study["cells"]
-    values = _pick([c[panel] for c in cells])
-    fig, axes = plt.subplots(1, len(values), figsize=(4.6 * len(values), 4), dpi=100, squeeze=False)
+    values = [v for v in sorted({c[panel] for c in cells}) if len({c[x] for c in cells if c[panel] == v}) > 1]
+    if not values:  # every curve would be a single point: draw against the other variable
+        x, panel = panel, x
+        values = sorted({c[panel] for c in cells})
+    values = _pick(values)
+    fig, axes = plt.subplots(1, len(values), figsize=(max(width * len(values) + 0.6, 7.0), 5.2), dpi=100,
+                             squeeze=False, layout="constrained")
     panels = []
     for ax, v in zip(axes[0], values):
         sel = sorted((c for c in cells if c[panel] == v), key=lambda c: c[x])
         xs = np.array([c[x] for c in sel], float)
-        for p in POPS:
-            _band(ax, xs, [c[p]["regret"] for c in sel], COLORS[p], p)
+        dropped = sum(_band(ax, xs, [c[p]["regret"] for c in sel], COLORS[p], p) for p in POPS)
+        _note_dropped(ax, dropped)
         ax.set_yscale("log")
+        ax.set_xscale("log", base=2 if x == "N" else 10)
+        ax.set_xlabel(AXIS[x] + ("" if x == "N" else f" ({study['points'][0]['budget_unit']})"))
+        ax.grid(True, which="major", alpha=0.3)
         panels.append((ax, v, xs))
-    return plt, fig, panels
+    panels[0][0].set_ylabel("regret J* - J (mean over tasks)")
+    return plt, fig, panels, x, panel
 
 
-def _save(plt, fig, path, title):
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+def _fit_lines(ax, study, x: str, fixed: float, xs, joint: bool) -> None:
+    """Section 3's fitted curves over `xs` (the other variable at `fixed`); `joint`: problem 2's
+    A + C sqrt(..) too."""
+    fits, q = study.get("fits", {}), study.get("problem2", {})
+    if xs.size < 2:
+        return
+    grid = np.geomspace(xs.min(), xs.max(), 50)
+    N, n = (grid, fixed) if x == "N" else (fixed, grid)
+    for p in POPS:
+        if p in fits:
+            ax.plot(grid, fits[p]["C"] * feature(p, fits["d"], N, n), "--", color=COLORS[p], lw=1,
+                    label=f"fit {fits[p]['model']}, C={fits[p]['C']:.2g} (R²={fits[p]['r2']:.2f})")
+            if joint and "C" in q:  # with the approximation term: A_p + C sqrt(...), one C (problem 2)
+                A = q["A_specialists" if p == "specialists" else "A_generalist"]
+                ax.plot(grid, A + q["C"] * feature(p, fits["d"], N, n), ":", color=COLORS[p], lw=1.5,
+                        label=f"fit A + C sqrt(..), {p} (joint R²={q['r2']:.2f})")
+
+
+def _panel_title(panel: str, v, unit: str) -> str:
+    return f"n = {v:g} {unit}" if panel == "n" else f"N = {v}"
+
+
+def _head(study) -> str:
+    p = study["points"][0]
+    return f"{p['family']} / {p['trainer']}"
+
+
+def _regret_plot(path, study, x: str, panel: str, title: str, joint: bool):
+    unit = study["points"][0]["budget_unit"]
+    plt, fig, panels, x_drawn, panel_drawn = _regret_panels(study, x, panel)
+    for ax, v, xs in panels:
+        _fit_lines(ax, study, x_drawn, v, xs, joint)
+        ax.set_title(_panel_title(panel_drawn, v, unit), fontsize=10)
+    if x_drawn != x:
+        xs = sorted({c[x] for c in study["cells"]})
+        title += (f"\n(one {x} = {xs[0]:g} in this sweep: regret against {x_drawn} instead)" if len(xs) == 1
+                  else f"\n(no {panel} of this sweep has two values of {x}: regret against {x_drawn} instead)")
+    return _save(plt, fig, path, title, fig.get_figwidth())
+
+
+def _save(plt, fig, path, title, width):
+    legend_outside(fig, fig.axes)
+    fig.suptitle(wrap(title, width - 0.4, 10), fontsize=10)
+    return save(plt, fig, path)
 
 
 def regret_vs_N(path, study):
-    fits, unit = study.get("fits", {}), study["points"][0]["budget_unit"]
-    plt, fig, panels = _regret_panels(study, "N", "n")
-    for ax, n, N in panels:
-        for p in POPS:
-            if p in fits:
-                grid = np.geomspace(N.min(), N.max(), 50)
-                ax.plot(grid, fits[p]["C"] * feature(p, fits["d"], grid, n), "--", color=COLORS[p], lw=1,
-                        label=f"{fits[p]['model']}, C={fits[p]['C']:.2g} (R²={fits[p]['r2']:.2f})")
-        ax.set_xscale("log", base=2)
-        ax.set_xlabel("number of tasks N")
-        ax.set_ylabel("regret J*_spec - J (mean over tasks)")
-        ax.set_title(f"fixed total budget n = {n:g} {unit}")
-        ax.legend(fontsize=7)
-    _save(plt, fig, path, f"{study['points'][0]['family']} / {study['points'][0]['trainer']}: regret vs N "
-          f"\n(geometric mean over seeds, band: 95% t-interval; fits on arithmetic means)")
+    return _regret_plot(path, study, "N", "n", f"{_head(study)}: regret vs N at a fixed total budget n\n"
+                        "(line: geometric mean over seeds, band: 95% t-interval; fits on arithmetic means)",
+                        joint=False)
 
 
 def regret_vs_n(path, study):
-    fits, q = study.get("fits", {}), study.get("problem2", {})
-    plt, fig, panels = _regret_panels(study, "n", "N")
-    for ax, N, n in panels:
-        grid = np.geomspace(n.min(), n.max(), 50) if n.size > 1 else n
-        for p in POPS:
-            if p in fits:
-                ax.plot(grid, fits[p]["C"] * feature(p, fits["d"], N, grid), "--", color=COLORS[p], lw=1,
-                        label=f"fit {fits[p]['model']}")
-                if "C" in q:  # with the approximation term: A_p + C sqrt(...), one C (problem 2)
-                    A = q["A_specialists" if p == "specialists" else "A_generalist"]
-                    ax.plot(grid, A + q["C"] * feature(p, fits["d"], N, grid), ":", color=COLORS[p], lw=1.5,
-                            label=f"fit A + C*sqrt(..) (joint R²={q['r2']:.2f})")
-        ax.set_xscale("log")
-        ax.set_xlabel(f"data budget n ({study['points'][0]['budget_unit']})")
-        ax.set_ylabel("regret")
-        ax.set_title(f"N = {N}" + ("" if n.size > 1 else " (one n in this sweep)"))
-        ax.legend(fontsize=7)
-    _save(plt, fig, path, "regret vs data:\nfitted C sqrt(d/n) (generalist), C sqrt(dN/n) (specialists)")
+    return _regret_plot(path, study, "n", "N", f"{_head(study)}: regret vs data budget n: fitted C sqrt(d/n) "
+                        "(generalist), C sqrt(dN/n) (specialists)", joint=True)
 
 
 def worst_vs_mean(path, study):
     plt = _plt()
     cells = study["cells"]
-    ns = _pick([c["n"] for c in cells], 3)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
-    styles = ["-o", "-s", "-^"]
-    for k, n in enumerate(ns):
-        sel = sorted((c for c in cells if c["n"] == n), key=lambda c: c["N"])
-        N = np.array([c["N"] for c in sel], float)
+    x, other = ("N", "n") if len({c["N"] for c in cells}) > 1 else ("n", "N")
+    fixed = _pick([c[other] for c in cells], 3)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), dpi=100, layout="constrained")
+    styles = ["-o", "--s", ":^"]
+    dropped = [0, 0]
+    for k, v in enumerate(fixed):
+        sel = sorted((c for c in cells if c[other] == v), key=lambda c: c[x])
+        xs = np.array([c[x] for c in sel], float)
         for p in POPS:
-            label = f"{p}, n={n:g}"
-            _band(axes[0], N, [c[p]["regret"] for c in sel], COLORS[p], label, styles[k])
-            _band(axes[1], N, [c[p]["worst_task_regret"] for c in sel], COLORS[p], label, styles[k])
-    for ax, title in zip(axes, ("mean over tasks", "worst task")):
-        ax.set_xscale("log", base=2)
+            label = f"{p}, {other}={v:g}"
+            dropped[0] += _band(axes[0], xs, [c[p]["regret"] for c in sel], COLORS[p], label, styles[k])
+            dropped[1] += _band(axes[1], xs, [c[p]["worst_task_regret"] for c in sel], COLORS[p], label, styles[k])
+    for ax, what, d in zip(axes, ("mean over tasks", "worst task"), dropped):
+        ax.set_xscale("log", base=2 if x == "N" else 10)
         ax.set_yscale("log")
-        ax.set_xlabel("number of tasks N")
-        ax.set_ylabel(f"regret ({title})")
-        ax.set_title(f"regret of the {title}")
-        ax.legend(fontsize=7)
+        ax.set_xlabel(AXIS[x])
+        ax.set_ylabel(f"regret ({what})")
+        ax.set_title(f"regret of the {what}", fontsize=10)
+        ax.grid(True, which="major", alpha=0.3)
+        _note_dropped(ax, d)
     p5 = study["problem5"]
-    _save(plt, fig, path, f"problem 5: generalist better on the mean, worse on the worst task at "
-          f"{len(p5['generalist_better_mean_worse_worst'])}/{p5['n_points']} points")
+    return _save(plt, fig, path, f"problem 5: the generalist better on the mean, worse on the worst task at "
+          f"{len(p5['generalist_better_mean_worse_worst'])}/{p5['n_points']} points", 11)
 
 
 def heldout_vs_param(path, study):
@@ -150,27 +190,31 @@ def heldout_vs_param(path, study):
     n_best = max(h["n"] for h in held)
     sel = [h for h in held if h["n"] == n_best]
     Ns = _pick([h["N"] for h in sel])
-    fig, axes = plt.subplots(1, len(Ns), figsize=(4.6 * len(Ns), 4), dpi=100, squeeze=False)
+    fig, axes = plt.subplots(1, len(Ns), figsize=(max(4.2 * len(Ns) + 0.6, 7.0), 5.2), dpi=100, squeeze=False,
+                             layout="constrained")
     names = [k for k in sel[0]["tasks"][0] if k not in POPS + ("region", "oracle", "oracle_J")]
     x_name = names[0]
+    ref = sel[0]["tasks"][0]["oracle"]
     for ax, N in zip(axes[0], Ns):
         h = next(h for h in sel if h["N"] == N)
         tasks = sorted(h["tasks"], key=lambda t: t[x_name])
         x = np.array([t[x_name] for t in tasks])
-        ref = tasks[0]["oracle"]
+        dropped = 0
         for p in POPS:
             label = p if p == "generalist" else "nearest trained specialist"
-            _band(ax, x, [t[p]["regret"] for t in tasks], COLORS[p], label)
+            dropped += _band(ax, x, [t[p]["regret"] for t in tasks], COLORS[p], label)
+        _note_dropped(ax, dropped)
         inside = [t[x_name] for t in tasks if t["region"] == "interpolation"]
         if inside:
             ax.axvspan(min(inside), max(inside), color="0.9", zorder=0, label="interpolation range")
         ax.set_yscale("log")
         ax.set_xlabel(f"task parameter {x_name}")
-        ax.set_ylabel(f"held-out regret vs {'J* (' + ref + ')' if ref != 'best_specialist' else 'nearest specialist'}")
-        ax.set_title(f"N = {N}, n = {n_best:g}")
-        ax.legend(fontsize=7)
-    _save(plt, fig, path, "held-out tasks: interpolation (shaded) and extrapolation")
-    return True
+        ax.set_title(f"N = {N}", fontsize=10)
+        ax.grid(True, which="major", alpha=0.3)
+    reference = f"J* ({ref})" if ref != "best_specialist" else "nearest specialist"
+    axes[0, 0].set_ylabel(f"held-out regret vs {reference}")
+    return _save(plt, fig, path, f"{_head(study)}: held-out tasks at n = {n_best:g} "
+                 f"{study['points'][0]['budget_unit']}: interpolation (shaded) and extrapolation", fig.get_figwidth())
 
 
 def write_all(sweep_dir: str, study: dict) -> list[str]:

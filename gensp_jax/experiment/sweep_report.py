@@ -39,6 +39,7 @@ import numpy as np
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment.config import validate
 from gensp_jax.experiment import sweep_plots
+from gensp_jax.experiment.provenance import provenance, stamped
 from gensp_jax.experiment.run import evaluate_run
 from gensp_jax.experiment.rundir import write_json
 from gensp_jax.experiment.sweep_plots import POPS, feature
@@ -323,7 +324,7 @@ def write_study(sweep_dir: str, heldout: bool = False, plots: bool = True, log=p
     points = load_points(sweep_dir, trusted)
     if not points:
         raise FileNotFoundError(f"{sweep_dir} holds no finished points (<point>/report.json)")
-    study = build_study(points, sweep_dir)
+    study = stamped(build_study(points, sweep_dir), provenance(), "gensp_jax.sweep_report")
     write_json(os.path.join(sweep_dir, "sweep_report.json"), study)  # an r^2 of constant data: null
     if plots:
         study["plots"] = sweep_plots.write_all(sweep_dir, study)

@@ -138,3 +138,15 @@ def skip_nonfinite(inner: optax.GradientTransformation, max_consecutive: int) ->
 def nonfinite_flag(opt_state) -> jax.Array:
     """1.0 if the last optimizer step was skipped for non-finite gradients (`skip_nonfinite`)."""
     return 1.0 - opt_state.last_finite.astype(jnp.float32)
+
+
+def per_task_mean(values: jax.Array, tasks: jax.Array, n_tasks: int) -> jax.Array:
+    """`[n_tasks]` mean of the lanes' `values [L]` by their task index `tasks [L]`, skipping NaN
+    (PPO's segments before a lane's first finished episode); NaN for a task without a value."""
+    valid = jnp.isfinite(values)
+    # A one-hot product, not a scatter (`segment_sum`): N is small, and XLA compiles a vmapped
+    # scatter far more slowly (the PPO population's compile +20% on the CPU).
+    member = (tasks[:, None] == jnp.arange(n_tasks)).astype(values.dtype)  # [L, N]
+    sums = jnp.matmul(jnp.where(valid, values, 0.0), member, precision="highest")  # no TF32 on GPUs
+    counts = jnp.matmul(valid.astype(values.dtype), member, precision="highest")
+    return jnp.where(counts > 0, sums / jnp.maximum(counts, 1), jnp.nan)

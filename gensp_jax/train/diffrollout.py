@@ -18,7 +18,7 @@ from gensp_jax.policies.networks import head_penalty
 from gensp_jax.errors import bounded
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks.base import Env, TaskFamily
-from gensp_jax.train.base import Trainer, TrainState, init_policy_params, make_optimizer, nonfinite_flag
+from gensp_jax.train.base import Trainer, TrainState, init_policy_params, make_optimizer, nonfinite_flag, per_task_mean
 from gensp_jax.train.rollout import family_returns, lane_tasks
 
 SCHEDULES = ("constant", "cosine")
@@ -48,7 +48,8 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
 
     shard_lanes: `sharding.LaneSharding` placing the lane batch on a device mesh (default: none).
 
-    Metrics per update: loss, mean_return (batch mean of the discounted return), grad_norm
+    Metrics per update: loss, mean_return (batch mean of the discounted return), task_return
+    (`[N]`: its mean per task), grad_norm
     (before clipping), param_norm, nonfinite (1.0 if this update was skipped for non-finite
     gradients). `cfg.window` > 0 truncates backpropagation to windows of that many steps.
     """
@@ -62,7 +63,8 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
         returns = family_returns(env, act, family, tasks, shard_lanes(jax.random.split(key_lanes, episodes)),
                                  cfg.remat, cfg.unroll, cfg.window)
         mean_return = jnp.mean(returns)
-        return -mean_return + penalty_weight * head_penalty(params), mean_return
+        return -mean_return + penalty_weight * head_penalty(params), (mean_return,
+                                                                      per_task_mean(returns, tasks, family.n_tasks))
 
     def init(key, family: TaskFamily) -> TrainState:
         key_params, key_train = jax.random.split(key)
@@ -72,11 +74,12 @@ def make_diffrollout(cfg: DiffRolloutConfig, env: Env, net: nn.Module, episodes:
 
     def update(state: TrainState, family: TaskFamily):
         key, key_loss = jax.random.split(state.key)
-        (loss, mean_return), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        (loss, (mean_return, task_return)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             state.params, family, key_loss)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {"loss": loss, "mean_return": mean_return, "grad_norm": optax.tree.norm(grads),
+        metrics = {"loss": loss, "mean_return": mean_return, "task_return": task_return,
+                   "grad_norm": optax.tree.norm(grads),
                    "param_norm": optax.tree.norm(params), "nonfinite": nonfinite_flag(opt_state)}
         return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
 

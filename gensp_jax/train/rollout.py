@@ -43,24 +43,42 @@ def episode_return(env: Env, act: ActFn, task, task_id, descriptor, key, remat: 
     each `window`-step window (0: through the whole episode). Chaotic dynamics (a swinging
     pendulum) have exploding gradients over long horizons; short windows keep them usable.
     """
+    play = episode_step(env, act, task, task_id, descriptor, window)
+
+    def step(carry, inputs):
+        carry, (_, _, _, reward, disc, _) = play(carry, inputs)
+        return carry, disc * reward
+
+    if remat:
+        step = jax.checkpoint(step)
+    init, xs = episode_start(env, task, key)
+    _, rewards = jax.lax.scan(step, init, xs, unroll=unroll)
+    return jnp.sum(rewards)
+
+
+def episode_start(env: Env, task, key):
+    """(the scan's initial carry (reset state, discount 1, alive 1), its inputs (per-step keys
+    `[H, 2]`, times `[H]`)) of the episode `key` plays."""
     key_reset, key_steps = jax.random.split(key)
-    state = env.reset(key_reset, task)
+    init = (env.reset(key_reset, task), jnp.ones(()), jnp.ones(()))
+    return init, (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
+
+
+def episode_step(env: Env, act: ActFn, task, task_id, descriptor, window: int = 0) -> Callable:
+    """One step of an episode, the body of its `lax.scan`: `((state, discount gamma^t, alive),
+    (key_t, t)) -> (next carry, (next state, obs, action, reward (0 once the episode has ended),
+    gamma^t, alive))`; `window` as `episode_return`'s."""
 
     def step(carry, inputs):
         key_t, t = inputs
         state, disc, alive = carry
         state = truncate_gradient(state, t, window)
-        action = act(env.observe(task, state), task_id, descriptor, t)
+        obs = env.observe(task, state)
+        action = act(obs, task_id, descriptor, t)
         state, reward, done = env.step(key_t, task, state, action)
-        ret = disc * reward * alive
-        return (state, disc * env.discount, alive * (1.0 - done)), ret
+        return (state, disc * env.discount, alive * (1.0 - done)), (state, obs, action, reward * alive, disc, alive)
 
-    init = (state, jnp.ones(()), jnp.ones(()))
-    if remat:
-        step = jax.checkpoint(step)
-    xs = (jax.random.split(key_steps, env.horizon), jnp.arange(env.horizon))
-    _, rewards = jax.lax.scan(step, init, xs, unroll=unroll)
-    return jnp.sum(rewards)
+    return step
 
 
 class LaneGroup(NamedTuple):
@@ -128,3 +146,54 @@ def family_returns(env: Env, act: ActFn, family: TaskFamily, tasks: jax.Array, k
                    keys[lanes])
 
     return concat_groups([group_returns(g) for g in lane_groups(env, family, tasks.shape[0])])
+
+
+# ----------------------------------------------------------------------------- recorded episodes
+
+
+class Trajectory(NamedTuple):
+    """One episode as `episode_return` plays it, step by step (a batch of episodes: leading axes
+    `[...]` before these).
+
+    states: `record(state)` of the reset state and of the state after each step `[H + 1, ...]`.
+    obs: `[H, obs_dim]` the observation each action answered; actions: `[H, act_dim]` (`[H]`
+    int32 for discrete actions); rewards: `[H]` each step's reward as the return counts it (0
+    once the episode has ended); weights: `[H]` its discount gamma^t in the return; alive: `[H]`
+    1.0 while the episode runs at the start of step t.
+    """
+
+    states: object
+    obs: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    weights: jax.Array
+    alive: jax.Array
+
+    def discounted_return(self) -> jax.Array:
+        """`[...]`: the episode's discounted return, `episode_return`'s sum."""
+        return jnp.sum(self.weights * self.rewards, axis=-1)
+
+    def running_return(self) -> jax.Array:
+        """`[..., H + 1]`: the discounted return collected before each recorded state (0 at the
+        reset state, the episode's return after its last step), aligned with `states`."""
+        partial = jnp.cumsum(self.weights * self.rewards, axis=-1)
+        return jnp.concatenate([jnp.zeros_like(partial[..., :1]), partial], axis=-1)
+
+
+def episode_trajectory(env: Env, act: ActFn, task, task_id, descriptor, key,
+                       record: Callable | None = None) -> Trajectory:
+    """The episode `episode_return(env, act, task, task_id, descriptor, key)` plays, recorded:
+    the same keys (reset and per-step), the same actions and rewards, so its
+    `discounted_return()` is that return. `record(state) -> pytree` picks what of each env state
+    to keep (default: all of it; a physics env's pose is enough to render it)."""
+    record = record or (lambda state: state)
+    play = episode_step(env, act, task, task_id, descriptor)
+
+    def step(carry, inputs):
+        carry, (state, *out) = play(carry, inputs)
+        return carry, (record(state), *out)
+
+    init, xs = episode_start(env, task, key)
+    _, (states, obs, actions, rewards, weights, alive) = jax.lax.scan(step, init, xs)
+    states = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), record(init[0]), states)
+    return Trajectory(states, obs, actions, rewards, weights, alive)

@@ -25,8 +25,8 @@ run:
   checkpoint_every_chunks: 1
   progress: false
   plots: false
-# gensp-train -m writes one run directory per point here; gensp-sweep uses the same layout.
-run_dir: ${hydra:runtime.output_dir}
+# gensp-train -m writes one run directory per point here (run_dir's default: the job's own);
+# gensp-sweep uses the same layout.
 hydra:
   sweep:
     dir: sweeps/${name}

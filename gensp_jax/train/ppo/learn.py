@@ -16,7 +16,7 @@ from flax import struct
 from gensp_jax.policies.networks import head_penalty
 from gensp_jax.sharding import no_sharding
 from gensp_jax.tasks.base import TaskFamily
-from gensp_jax.train.base import TrainState, nonfinite_flag
+from gensp_jax.train.base import TrainState, nonfinite_flag, per_task_mean
 from gensp_jax.train.ppo.collect import Rollout, lane_act_mask
 from gensp_jax.train.ppo.config import PPOConfig
 from gensp_jax.train.ppo.losses import compute_gae, normalize_advantages, ppo_loss
@@ -32,12 +32,16 @@ def split_keys(state: TrainState):
 class LearnInputs:
     """An update's learning inputs (`Learner.prepare`): the flat samples `data` `{name: [S,
     ...]}` (S = steps x lanes), the statistics `aux` with this batch's value targets, the RL
-    loss weight `alpha` `[]` (BC+RL's schedule, else 1) and the epochs' keys `[epochs, 2]`."""
+    loss weight `alpha` `[]` (BC+RL's schedule, else 1), the epochs' keys `[epochs, 2]` and the
+    rollout's mean return per task `task_return` `[N]` (segments: each lane's last finished
+    episode counted for the lane's task of this segment, exact under stratified task sampling,
+    where a lane keeps its task)."""
 
     data: dict
     aux: Any
     alpha: jax.Array
     epoch_keys: jax.Array
+    task_return: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,7 +116,8 @@ class Learner:
         if act_mask is not None:
             data["act_mask"] = per_lane(act_mask)
         alpha = jnp.ones(()) if self.bc is None else self.bc.alpha(state.step)
-        return LearnInputs(data=data, aux=aux, alpha=alpha, epoch_keys=jax.random.split(keys[2], cfg.epochs))
+        return LearnInputs(data=data, aux=aux, alpha=alpha, epoch_keys=jax.random.split(keys[2], cfg.epochs),
+                           task_return=per_task_mean(collected.returns, tasks, family.n_tasks))
 
     def epoch_batches(self, inputs: LearnInputs, key_epoch):
         """One epoch's minibatches `[minibatches, samples / minibatches, ...]` and their keys."""
@@ -138,7 +143,7 @@ class Learner:
         metrics = {k: v.mean() for k, v in stats.items() if k != "nonfinite"}
         # Segments: the lanes that finished an episode (NaN before any has).
         mean_return = collected.returns.mean() if collected.carry is None else jnp.nanmean(collected.returns)
-        metrics.update(mean_return=mean_return, nonfinite=stats["nonfinite"].sum())
+        metrics.update(mean_return=mean_return, task_return=inputs.task_return, nonfinite=stats["nonfinite"].sum())
         new = state.replace(params=params, opt_state=opt_state, key=keys[0], step=state.step + 1, aux=aux,
                             rollout=collected.carry)
         return new, metrics
