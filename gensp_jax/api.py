@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
-import re
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -86,33 +84,11 @@ def overrides_of(config_or_overrides) -> list[str]:
     if isinstance(config_or_overrides, str):
         return [config_or_overrides]
     if isinstance(config_or_overrides, Mapping):
-        return [f"{k}={_hydra_value(v)}" for k, v in config_or_overrides.items()]
+        return [f"{k}={composition.hydra_value(v)}" for k, v in config_or_overrides.items()]
     if isinstance(config_or_overrides, Sequence) and all(isinstance(o, str) for o in config_or_overrides):
         return list(config_or_overrides)
     raise ConfigError("config_or_overrides", "must be override strings ['key=value', ...], a mapping of dotted "
                       f"keys to values, or a composed config; got {type(config_or_overrides).__name__}")
-
-
-def _hydra_value(v) -> str:
-    """A Python value in Hydra's override grammar: strings quoted (so `a,b` is no sweep and
-    `"3"` stays a string), lists `[a,b]`, dicts `{k:v}`, None `null`."""
-    if v is None:
-        return "null"
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float) and not math.isfinite(v):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")  # Hydra's words for them
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        # Hydra's quoted strings: a backslash escapes only a quote or the backslashes before one.
-        quoted = re.sub(r"(\\*)'", lambda m: m.group(1) * 2 + "\\'", v)
-        return "'" + re.sub(r"(\\+)$", lambda m: m.group(1) * 2, quoted) + "'"
-    if isinstance(v, Mapping):
-        return "{" + ",".join(f"{k}:{_hydra_value(x)}" for k, x in v.items()) + "}"
-    if isinstance(v, (list, tuple)):
-        return "[" + ",".join(_hydra_value(x) for x in v) + "]"
-    raise ConfigError("config_or_overrides", f"cannot write {v!r} ({type(v).__name__}) as an override value")
 
 
 def is_composed(config) -> bool:

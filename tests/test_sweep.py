@@ -18,7 +18,7 @@ import pytest
 from gensp_jax import evaluate as ev
 from gensp_jax import sweep_vmap as sv
 from gensp_jax.experiment import sweep, sweep_report
-from gensp_jax.experiment.config import ConfigError
+from gensp_jax.experiment.config import ConfigError, validate
 from gensp_jax.experiment.build import restore_run
 from gensp_jax.experiment.run import train
 from gensp_jax.policies.networks import PolicyConfig
@@ -148,7 +148,7 @@ def test_vmapped_point_equals_the_point_run_alone(finished_sweep, tmp_path, cach
     points = sweep.make_points(sweep_dir, TINY + ["family.n_tasks=3", "seed=1", f"run.compilation_cache={cache}"])
     alone_dir = str(tmp_path / "alone")
     config = dict(points[0].config, run_dir=alone_dir)
-    alone = train(sweep.validate(config), config, log=lambda *a: None)
+    alone = train(validate(config), config, log=lambda *a: None)
     with open(os.path.join(sweep_dir, name, "report.json")) as f:
         inside = json.load(f)
     for pop in ("generalist", "specialists"):
@@ -339,7 +339,7 @@ def test_several_embodiments_sweep_end_to_end(tmp_path):
     assert summary["status"] == "finished" and lines[0] == "vmapped path: 2 points in ONE compiled program (vmap)"
     points = sweep.make_points(sweep_dir, tiny + ["seed=1"])
     config = dict(points[0].config, run_dir=str(tmp_path / "alone"))
-    alone = train(sweep.validate(config), config, log=lambda *a: None)
+    alone = train(validate(config), config, log=lambda *a: None)
     with open(os.path.join(sweep_dir, "seed=1", "report.json")) as f:
         inside = json.load(f)
     assert [e["tasks"] for e in inside["embodiments"]] == [[0, 1], [2, 3]]

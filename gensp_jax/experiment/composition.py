@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import os
+import re
+from typing import Mapping
 
 from gensp_jax.configs import CONFIG_DIR, config_groups, search_dirs
 from gensp_jax.errors import ConfigError
@@ -23,6 +26,28 @@ class OverrideError(ConfigError):
     def __init__(self, message: str):
         ValueError.__init__(self, message)
         self.field, self.message = "overrides", message
+
+
+def hydra_value(v) -> str:
+    """A Python value in Hydra's override grammar: strings quoted (so `a,b` is no sweep and
+    `"3"` stays a string), lists `[a,b]`, dicts `{k:v}`, None `null`."""
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")  # Hydra's words for them
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        # Hydra's quoted strings: a backslash escapes only a quote or the backslashes before one.
+        quoted = re.sub(r"(\\*)'", lambda m: m.group(1) * 2 + "\\'", v)
+        return "'" + re.sub(r"(\\+)$", lambda m: m.group(1) * 2, quoted) + "'"
+    if isinstance(v, Mapping):
+        return "{" + ",".join(f"{k}:{hydra_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(hydra_value(x) for x in v) + "]"
+    raise ConfigError("overrides", f"cannot write {v!r} ({type(v).__name__}) as an override value")
 
 
 def hydra_message(e: BaseException) -> str:

@@ -132,11 +132,10 @@ def _returns_mean(x, axis=None):
 @dataclasses.dataclass(frozen=True)
 class RowContext:
     """What turns a chunk's metrics into a metrics row: the env steps of one update (all
-    populations), whether the trainer has returns (pure BC has none), and the family's exact
-    oracle `J* [N]` with the task weights rho `[N]` (None without one: no regret columns)."""
+    populations), and the family's exact oracle `J* [N]` with the task weights rho `[N]` (None
+    without one: no regret columns)."""
 
     env_steps_per_update: int
-    returns: bool
     oracle_J: np.ndarray | None
     weights: np.ndarray
 
@@ -147,19 +146,19 @@ def row_context(exp: Experiment) -> RowContext:
     budget = stated_budget(exp)
     weights = np.asarray(family.weights, np.float64)
     return RowContext(env_steps_per_update=budget["env_steps_total"] // exp.cfg.trainer.updates,
-                      returns=exp.cfg.trainer_name != "bc",
                       oracle_J=None if J is None else np.asarray(jax.device_get(J), np.float64),
                       weights=weights / weights.sum())
 
 
 def _population_row(name: str, m: dict, ctx: RowContext, per_task) -> dict:
-    """`name/loss`, `name/grad_norm`, `name/nonfinite`, `name/param_norm`; with returns,
+    """`name/loss`, `name/grad_norm`, `name/nonfinite`, `name/param_norm`; where the
+    trainer reports returns (pure BC has none),
     `name/mean_return` and, given `per_task [N]` returns, `name/task_i/return`; with an oracle,
     `name/regret` (rho-weighted over the tasks, like the report's) and `name/task_i/regret`."""
     row = {f"{name}/loss": float(np.mean(m["loss"])), f"{name}/grad_norm": float(np.mean(m["grad_norm"]))}
     if "param_norm" in m:  # trainers that log it (differentiable rollouts)
         row[f"{name}/param_norm"] = float(np.mean(m["param_norm"]))
-    if not ctx.returns:
+    if "mean_return" not in m:
         return row
     row[f"{name}/mean_return"] = float(_returns_mean(m["mean_return"]))
     if per_task is None:
@@ -186,7 +185,8 @@ def chunk_metrics(step: int, metrics, ctx: RowContext, wall_s: float, chunk_s: f
     gen_tasks = _returns_mean(gen["task_return"], axis=0) if "task_return" in gen else None
     row.update(_population_row("generalist", gen, ctx, gen_tasks))
     row["generalist/nonfinite"] = int(np.sum(gen["nonfinite"]))
-    row.update(_population_row("specialists", spec, ctx, _returns_mean(spec["mean_return"], axis=0)))
+    spec_tasks = _returns_mean(spec["mean_return"], axis=0) if "mean_return" in spec else None
+    row.update(_population_row("specialists", spec, ctx, spec_tasks))
     nonfinite = np.sum(spec["nonfinite"], axis=0)
     row["specialists/nonfinite"] = int(np.sum(nonfinite))
     row.update({f"specialists/task_{i}/nonfinite": int(x) for i, x in enumerate(nonfinite)})
@@ -426,7 +426,7 @@ def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, c
                 for logger, row in zip(loggers, rows):
                     logger.log(row)
             bar.update(1)
-            shown = "mean_return" if contexts[0].returns else "loss"
+            shown = "mean_return" if "generalist/mean_return" in rows[0] else "loss"
             bar.set_postfix(gen=f"{rows[0]['generalist/' + shown]:.4f}", spec=f"{rows[0]['specialists/' + shown]:.4f}")
             if label is not None:
                 log(f"  {label}: update {step}/{cfg.trainer.updates}")

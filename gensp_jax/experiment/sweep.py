@@ -31,11 +31,11 @@ import jax
 import numpy as np
 
 from gensp_jax import sweep_vmap as sv
-from gensp_jax.configs import CONFIG_DIR
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import sweep_report
 from gensp_jax.experiment.build import build_family, build_points
-from gensp_jax.experiment.config import ExperimentConfig, pin_files, training_identity, validate
+from gensp_jax.experiment.composition import _compose, _hydra_initialized, compose, hydra_value, resolved
+from gensp_jax.experiment.config import ExperimentConfig, training_identity
 from gensp_jax.experiment.loggers import check_loggers
 from gensp_jax.experiment.loop import Group, Point, StopRequested, enable_compilation_cache, train_points, writing
 from gensp_jax.experiment.plots import PlotWorker
@@ -49,22 +49,6 @@ GROUPS_DIR = "_groups"
 
 
 # ----------------------------------------------------------------------------- grid
-
-
-def _hydra_compose(overrides: Sequence[str], return_hydra_config: bool = False):
-    from hydra import compose, initialize_config_dir
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    try:
-        with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-            return compose(config_name="config", overrides=list(overrides), return_hydra_config=return_hydra_config)
-    except (HydraException, OmegaConfBaseException) as e:
-        text = str(e).splitlines()[0]
-        if text.startswith("Could not override '"):
-            key = text.split("'")[1]
-            raise ConfigError(key, f"unknown key; the keys of each group are in {CONFIG_DIR}/<group>/*.yaml or config.yaml") from None
-        raise ConfigError("overrides", text) from None
 
 
 def split_overrides(overrides: Sequence[str]) -> tuple[list[str], dict[str, str]]:
@@ -109,7 +93,8 @@ def sweep_grid(overrides: Sequence[str]) -> tuple[list[str], dict[str, str], str
     config's `hydra.sweeper.params`, less the keys the command line pins (`key=value`), plus
     the command line's own sweeps (`key=a,b`), which replace the config's for the same key."""
     plain, cli_sweeps = split_overrides(overrides)
-    base = _hydra_compose(plain, return_hydra_config=True)
+    with _hydra_initialized():
+        base = _compose(plain)  # with Hydra's node: the sweeper's params
     params = {str(k): str(v) for k, v in (base.hydra.sweeper.get("params") or {}).items()}
     pinned = {o.split("=", 1)[0].lstrip("+~") for o in plain}
     params = {k: v for k, v in params.items() if k not in pinned}  # `key=value` pins a swept key
@@ -119,18 +104,13 @@ def sweep_grid(overrides: Sequence[str]) -> tuple[list[str], dict[str, str], str
 
 def make_points(sweep_dir: str, overrides: Sequence[str]) -> list[Point]:
     """Compose and validate every point (bad input fails here, before anything is built)."""
-    from omegaconf import OmegaConf
-
     plain, params, _ = sweep_grid(overrides)
     points = []
     for combo in expand_grid(params):
         name = point_name(combo)
-        run_dir = os.path.join(sweep_dir, name)
-        quoted = run_dir.replace("\\", "\\\\").replace("'", "\\'")
-        cfg = _hydra_compose(plain + list(combo) + [f"run_dir='{quoted}'"])
-        config = pin_files(OmegaConf.to_container(cfg, resolve=True))
-        config.pop("hydra", None)
-        points.append(Point(name, config, validate(config, allow_targets=True)))  # the command line's
+        run_dir = hydra_value(os.path.join(sweep_dir, name))
+        config, cfg = resolved(compose(plain + list(combo) + [f"run_dir={run_dir}"]))  # the command line's
+        points.append(Point(name, config, cfg))
     if len({p.name for p in points}) != len(points):
         raise ConfigError("hydra.sweeper.params", "two points share a name; each key may appear once")
     for p in points:

@@ -228,7 +228,7 @@ def bc_step(optimizer, state: TrainState, key, loss, grads):
     """One optimizer step of BC on (loss, grads); -> (state, BC's metrics)."""
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
-    metrics = {"loss": loss, "bc_loss": loss, "mean_return": jnp.zeros(()),
+    metrics = {"loss": loss, "bc_loss": loss,
                "grad_norm": optax.tree.norm(grads), "nonfinite": nonfinite_flag(opt_state)}
     return state.replace(params=params, opt_state=opt_state, key=key, step=state.step + 1), metrics
 
