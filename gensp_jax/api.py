@@ -21,7 +21,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from gensp_jax.deploy.task_policy import TaskPolicy
+from gensp_jax.deploy.task_policy import TaskPolicy, hybrid_trained
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import render, run
 from gensp_jax.experiment.build import Experiment, restore_run
@@ -38,7 +38,8 @@ class Result:
     written), the `metrics` rows (flat keys, one a chunk), the restored `state` at update
     `step`, the built `experiment`, and each population as a `TaskPolicy`:
     `generalist.act(obs, task)`, `specialists.act(obs, task)` (task i's specialist), and the
-    `dr_generalist` where the run trained one (else None)."""
+    `dr_generalist` and the `hybrid` (task i's head on the frozen generalist encoder) where the
+    run trained them (else None)."""
 
     run_dir: str
     config: dict
@@ -50,6 +51,7 @@ class Result:
     generalist: TaskPolicy
     specialists: TaskPolicy
     dr_generalist: TaskPolicy | None
+    hybrid: TaskPolicy | None = None
 
     @property
     def params(self) -> dict:
@@ -139,4 +141,5 @@ def load(run_dir: str) -> Result:
     policy = lambda kind: TaskPolicy.from_experiment(exp, state, kind)
     return Result(run_dir=run_dir, config=config, report=report, metrics=read_metrics(run_dir), step=step,
                   state=state, experiment=exp, generalist=policy("generalist"), specialists=policy("specialists"),
-                  dr_generalist=None if state.dr_generalist is None else policy("dr_generalist"))
+                  dr_generalist=None if state.dr_generalist is None else policy("dr_generalist"),
+                  hybrid=policy("hybrid") if hybrid_trained(state) else None)

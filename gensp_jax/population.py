@@ -30,20 +30,45 @@ from gensp_jax.train.ppo import Collector, Learner, PPOParts, Rollout, split_key
 from gensp_jax.train.rollout import lane_groups
 
 DR_KEY = 0x0D2  # folded into a run's init key: the domain-randomization generalist's own key
+HYBRID_KEY = 0x4B1  # folded into a run's init key: the hybrid's heads' own keys
 
 
-POPULATIONS = ("generalist", "specialists", "dr_generalist")  # PopulationState's members, in order
+POPULATIONS = ("generalist", "specialists", "dr_generalist", "hybrid")  # PopulationState's members, in order
 
 
 @struct.dataclass
 class PopulationState:
     """generalist: a `TrainState`; specialists: a `TrainState` whose leaves lead with `[N]`;
     dr_generalist: the domain-randomization generalist's `TrainState` (`populations.dr_generalist`)
-    or None."""
+    or None; hybrid: the hybrid's per-task `TrainState`s, leaves `[N]` like the specialists'
+    (`populations.hybrid`), or None."""
 
     generalist: TrainState
     specialists: TrainState
     dr_generalist: TrainState | None = None
+    hybrid: TrainState | None = None
+
+
+ENCODER = "encoder"  # the shared encoder f_phi's submodule in a policy's params (`PolicyNet`)
+
+
+def _actor(params):
+    """The policy network's variables inside a trainer's params: PPO and BC keep them under
+    "actor" (beside a critic, a log-std), differentiable rollouts are the net's own."""
+    return params["actor"] if "actor" in params else params
+
+
+def graft_encoder(heads: TrainState, generalist: TrainState) -> TrainState:
+    """The hybrid's states (leaves `[N]`) with their policy's shared encoder replaced by the
+    generalist's, broadcast over the N heads: the features every head reads are the trained
+    generalist's f_phi (frozen: the hybrid's policy stops gradients at them, `PolicyNet`'s
+    `freeze_encoder`)."""
+    theirs = _actor(generalist.params)["params"][ENCODER]
+    n = jax.tree.leaves(heads.step)[0].shape[0]
+    tiled = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), theirs)
+    params = jax.tree.map(lambda x: x, heads.params)  # a copy of the nesting, leaves shared
+    _actor(params)["params"][ENCODER] = tiled
+    return heads.replace(params=params)
 
 
 def vmap_trainer(trainer: Trainer, spmd_axis_name: str | None = None) -> Trainer:
@@ -56,8 +81,9 @@ def vmap_trainer(trainer: Trainer, spmd_axis_name: str | None = None) -> Trainer
 
 
 def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None = None,
-                    dr_generalist: Trainer | None = None) -> Trainer:
-    """One `Trainer` over a `PopulationState`: both populations advance one update per call.
+                    dr_generalist: Trainer | None = None, hybrid=None, main_updates: int = 0) -> Trainer:
+    """One `Trainer` over a `PopulationState`: every population advances one update per call (with
+    a hybrid: those of the call's phase, below).
 
     `init(key, family)` splits the key into the generalist's and N specialists' keys (every leaf
     of its state strongly typed, `train.base.strong_types`);
@@ -72,28 +98,71 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
     those of a run without it.
     Trainers that declare their update's halves (`Trainer.parts`) update both populations
     together (`update_together`) where that applies: one embodiment, one device.
+    hybrid: the hybrid's per-task heads (`populations.hybrid`): a specialist's trainer whose
+    policy stops gradients at its shared encoder (one per embodiment, like `specialist`), or
+    None. With it an update is one of two phases, chosen in the program by the generalist's
+    update count (`lax.cond`): below `main_updates` the populations above advance and the
+    hybrid waits; from then on only the hybrid's heads train, each update reading the frozen
+    generalist's encoder (`graft_encoder`). The inactive phase's metrics are zeros (the host
+    loop reads each phase's own); the hybrid's keys are folded from the init key, so the other
+    members' states are those of a run without it.
     """
     per_group = (specialist,) if isinstance(specialist, Trainer) else tuple(specialist)
     vmapped = tuple(vmap_trainer(t, spmd_axis_name) for t in per_group)
+    if hybrid is not None and main_updates <= 0:
+        raise ValueError(f"main_updates: the hybrid's heads train after the first phase's updates, got {main_updates}")
+    heads = None if hybrid is None else tuple(vmap_trainer(t, spmd_axis_name) for t in (
+        (hybrid,) if isinstance(hybrid, Trainer) else tuple(hybrid)))
 
-    def groups(family: TaskFamily):
+    def groups(family: TaskFamily, trainers=vmapped):
         bounds = family.group_bounds()
-        if len(bounds) != len(vmapped):
+        if len(bounds) != len(trainers):
             raise ConfigError("family", f"{len(bounds)} embodiment groups need as many specialist trainers, "
-                             f"got {len(vmapped)}")
-        return [(vmapped[g], a, b) for g, (a, b) in enumerate(bounds) if b > a]
+                             f"got {len(trainers)}")
+        return [(trainers[g], a, b) for g, (a, b) in enumerate(bounds) if b > a]
+
+    def per_task_init(trainers, key, family: TaskFamily):
+        keys = jax.random.split(key, family.n_tasks)
+        singles = family.singletons()
+        return concat_groups([t.init(keys[a:b], task_slice(singles, a, b)) for t, a, b in groups(family, trainers)])
+
+    def per_task_update(trainers, states, family: TaskFamily):
+        singles = family.singletons()
+        parts = [t.update(task_slice(states, a, b), task_slice(singles, a, b)) for t, a, b in groups(family, trainers)]
+        return concat_groups([p[0] for p in parts]), concat_groups([p[1] for p in parts])
 
     def init(key, family: TaskFamily) -> PopulationState:
         key_gen, key_spec = jax.random.split(key)
-        keys_spec = jax.random.split(key_spec, family.n_tasks)
-        singles = family.singletons()
-        spec = concat_groups([t.init(keys_spec[a:b], task_slice(singles, a, b)) for t, a, b in groups(family)])
+        spec = per_task_init(vmapped, key_spec, family)
         dr = None if dr_generalist is None else dr_generalist.init(jax.random.fold_in(key, DR_KEY), family)
+        hyb = None if heads is None else per_task_init(heads, jax.random.fold_in(key, HYBRID_KEY), family)
         # Strongly typed, as a restored checkpoint is: a resumed run has the same jit signature.
         return strong_types(PopulationState(generalist=generalist.init(key_gen, family), specialists=spec,
-                                            dr_generalist=dr))
+                                            dr_generalist=dr, hybrid=hyb))
 
     def update(state: PopulationState, family: TaskFamily):
+        if heads is None:
+            return first_phase(state, family)
+        # Each phase jitted on its own: the other branch's zero metrics take its shapes from the
+        # trace cache (`eval_shape` of the same jitted function traces it once).
+        first, second = jax.jit(first_phase), jax.jit(hybrid_phase)
+        zeros = lambda fn: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(fn, state, family)[1])
+
+        def run_first(s):
+            s, m = first(s, family)
+            return s, {**m, "hybrid": zeros(second)["hybrid"]}
+
+        def run_second(s):
+            s, m = second(s, family)
+            return s, {**zeros(first), **m}
+
+        return jax.lax.cond(state.generalist.step < main_updates, run_first, run_second, state)
+
+    def hybrid_phase(state: PopulationState, family: TaskFamily):
+        hyb, metrics = per_task_update(heads, graft_encoder(state.hybrid, state.generalist), family)
+        return state.replace(hybrid=hyb), {"hybrid": metrics}
+
+    def first_phase(state: PopulationState, family: TaskFamily):
         together = None
         if len(per_group) == 1 and generalist.parts is not None and per_group[0].parts is not None:
             together = update_together(generalist.parts, per_group[0].parts, state.generalist, state.specialists,
@@ -102,15 +171,12 @@ def make_population(generalist: Trainer, specialist, spmd_axis_name: str | None 
             (gen, gen_metrics), (spec, spec_metrics) = together
         else:
             gen, gen_metrics = generalist.update(state.generalist, family)
-            singles = family.singletons()
-            parts = [t.update(task_slice(state.specialists, a, b), task_slice(singles, a, b))
-                     for t, a, b in groups(family)]
-            spec, spec_metrics = concat_groups([p[0] for p in parts]), concat_groups([p[1] for p in parts])
+            spec, spec_metrics = per_task_update(vmapped, state.specialists, family)
         metrics = {"generalist": gen_metrics, "specialists": spec_metrics}
         dr = state.dr_generalist
         if dr_generalist is not None:
             dr, metrics["dr_generalist"] = dr_generalist.update(dr, family)
-        return PopulationState(generalist=gen, specialists=spec, dr_generalist=dr), metrics
+        return state.replace(generalist=gen, specialists=spec, dr_generalist=dr), metrics
 
     def act(state: PopulationState, obs, task_id, descriptor):
         return generalist.act(state.generalist, obs, task_id, descriptor)
@@ -291,13 +357,15 @@ def _all_finite(tree) -> jax.Array:
 
 
 def member_finite(state: PopulationState) -> dict:
-    """`{"generalist": [] bool, "specialists": [N] bool}` (and `"dr_generalist": [] bool`): whose
-    train state (less the carried rollout's env states, which may hold anything after a
-    termination) is free of NaN and inf."""
+    """`{"generalist": [] bool, "specialists": [N] bool}` (and `"dr_generalist": [] bool`,
+    `"hybrid": [N] bool`): whose train state (less the carried rollout's env states, which may
+    hold anything after a termination) is free of NaN and inf."""
     state = without_rollout(state)
     out = {"generalist": _all_finite(state.generalist), "specialists": jax.vmap(_all_finite)(state.specialists)}
     if state.dr_generalist is not None:
         out["dr_generalist"] = _all_finite(state.dr_generalist)
+    if state.hybrid is not None:
+        out["hybrid"] = jax.vmap(_all_finite)(state.hybrid)
     return out
 
 

@@ -159,16 +159,21 @@ class Layout:
         lanes as the collector plays them: the generalist's `[L, ...]` over every device, the
         specialists' `[N, L, ...]` also over `episodes`; a lane count that does not divide
         those devices (a group of a several-embodiment family) leaves its lanes whole."""
-        tasks = NamedSharding(self.mesh, P(TASK_AXIS))
-        spec = abstract_state.specialists
-        spec_sh = jax.tree.map(lambda x: tasks if np.ndim(x) else self.replicated, spec)
-        if spec.rollout is not None:
-            spec_sh = spec_sh.replace(rollout=jax.tree.map(
-                lambda x: self.lanes_split(x, (TASK_AXIS,), (EPISODE_AXIS,)), spec.rollout))
-        dr = abstract_state.dr_generalist
+        dr, hybrid = abstract_state.dr_generalist, abstract_state.hybrid
         return abstract_state.replace(generalist=self.generalist_shardings(abstract_state.generalist),
-                                      specialists=spec_sh,
-                                      dr_generalist=None if dr is None else self.generalist_shardings(dr))
+                                      specialists=self.per_task_shardings(abstract_state.specialists),
+                                      dr_generalist=None if dr is None else self.generalist_shardings(dr),
+                                      hybrid=None if hybrid is None else self.per_task_shardings(hybrid))
+
+    def per_task_shardings(self, state):
+        """Per-task states (the specialists', the hybrid's heads): leaves `[N, ...]` over `tasks`,
+        a carried rollout's lanes also over `episodes`."""
+        tasks = NamedSharding(self.mesh, P(TASK_AXIS))
+        out = jax.tree.map(lambda x: tasks if np.ndim(x) else self.replicated, state)
+        if state.rollout is not None:
+            out = out.replace(rollout=jax.tree.map(
+                lambda x: self.lanes_split(x, (TASK_AXIS,), (EPISODE_AXIS,)), state.rollout))
+        return out
 
     def generalist_shardings(self, state):
         """A generalist's state (the contextual or the domain-randomization one) replicated, its

@@ -234,6 +234,19 @@ def test_every_policy_config_acts(name, tmp_path):
     n, obs_dim, act_dim = 5, 1, 1  # the lab's scalar joints
     obs = np.ones((n, obs_dim), np.float32)
     tid, desc = np.arange(n, dtype=np.int32), np.linspace(-1, 1, n, dtype=np.float32)[:, None]
+    if pol.encoder == "cnn" or pol.context == "instruction":  # they read a family's image / sentences
+        from gensp_jax.errors import ConfigError
+        from gensp_jax.tasks import family_builder, scalar_linear
+        from gensp_jax.tasks.instructions import with_instruction_context
+
+        with pytest.raises(ConfigError):
+            pol.bind(scalar_linear(n_tasks=n))
+        spec = family_builder("reacher_depth")(n_tasks=n, n_heldout=2)
+        spec = with_instruction_context(spec) if pol.context == "instruction" else spec
+        pol = pol.bind(spec)
+        obs_dim, act_dim = spec.env.obs_dim, spec.env.act_dim
+        obs = np.repeat(np.random.default_rng(0).uniform(size=(1, obs_dim)).astype(np.float32), n, axis=0)
+        desc = np.asarray(spec.train.descriptor[:n])
     for specialist in (False, True):
         net = pol.build(act_dim, n, specialist=specialist)
         params = jax.jit(net.init)(jax.random.PRNGKey(0), obs[0], tid[0], desc[0])
@@ -245,7 +258,7 @@ def test_every_policy_config_acts(name, tmp_path):
 
 
 BAD = [
-    (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, mjcf, pendulum, playground, python, reacher, reacher_multi, scalar_linear"),
+    (["family=foo"], "family: unknown 'foo'; allowed: bandit, cartpole, hopper, joint2, mjcf, pendulum, playground, python, reacher, reacher_depth, reacher_multi, scalar_linear"),
     (["policy=nope"], "policy: unknown 'nope'"),
     (["trainer=nope"], "trainer: unknown 'nope'"),
     (["family.n_tasks=0"], "family.n_tasks: must be a positive integer"),

@@ -39,6 +39,9 @@ from gensp_jax.experiment.config import validate
 from gensp_jax.experiment.build import build
 from gensp_jax.policies.networks import CONTEXTS, HEADS
 
+# instruction reads token ids of a family's vocabulary: tests/test_export_images.py
+VECTOR_CONTEXTS = tuple(c for c in CONTEXTS if c != "instruction")
+
 LAYERS = {
     "deterministic": ["trainer=diffrollout"],
     "gaussian": ["trainer=ppo", "trainer.normalize_obs=false"],
@@ -57,7 +60,7 @@ EXTRAS = {
 
 
 def latin_square():
-    return [(c, h, list(LAYERS)[(i + j) % 3]) for i, c in enumerate(CONTEXTS) for j, h in enumerate(HEADS)]
+    return [(c, h, list(LAYERS)[(i + j) % 3]) for i, c in enumerate(VECTOR_CONTEXTS) for j, h in enumerate(HEADS)]
 
 
 def architecture_overrides(context, head, layer):
@@ -124,7 +127,7 @@ def test_exports_agree_with_jax_extra_layers(name, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("context,head,layer", list(itertools.product(CONTEXTS, HEADS, LAYERS)),
+@pytest.mark.parametrize("context,head,layer", list(itertools.product(VECTOR_CONTEXTS, HEADS, LAYERS)),
                          ids=lambda x: str(x))
 def test_exports_agree_with_jax_full_product(context, head, layer, tmp_path):
     check_exports(hybrid_policy(architecture_overrides(context, head, layer)), tmp_path)

@@ -57,11 +57,13 @@ def _apply(net, *args):
     return np.asarray(_jit_apply(net)(*args))
 
 
-COMBOS = list(itertools.product(CONTEXTS, HEADS))
+# instruction reads token ids of a family's vocabulary: tests/test_cnn.py, tests/test_export_images.py
+VECTOR_CONTEXTS = tuple(c for c in CONTEXTS if c != "instruction")
+COMBOS = list(itertools.product(VECTOR_CONTEXTS, HEADS))
 
 
 def test_all_combinations_listed():
-    assert set(CONTEXTS) == {"none", "task_id", "one_hot", "descriptor"}
+    assert set(CONTEXTS) == {"none", "task_id", "one_hot", "descriptor", "instruction"}
     assert set(HEADS) == {"concat", "multihead", "film"}
 
 
@@ -125,7 +127,7 @@ def test_film_is_identity_at_init():
     np.testing.assert_array_equal(_apply(net, params, obs, tid, desc), _apply(net, params, obs, other, desc))
 
 
-@pytest.mark.parametrize("context", CONTEXTS)
+@pytest.mark.parametrize("context", VECTOR_CONTEXTS)
 def test_multihead_heads_are_isolated(context):
     net = _net(context, "multihead")
     params = _jitter(_init(net))

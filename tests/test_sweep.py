@@ -310,12 +310,13 @@ def test_several_embodiments_vmap_over_points(setup):
     specs = tuple(make_diffrollout(DiffRolloutConfig(), m, policy.build(d, n, specialist=True), 4) for m in env.members)
     pop = make_population(gen, specs)
     keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in (0, 1)])
-    evaluate = functools.partial(_returns, gen.act, specs[0].act, None, env, "two_embodiments", "best_specialist", 8)
+    evaluate = functools.partial(_returns, gen.act, specs[0].act, None, None, env, "two_embodiments", "best_specialist",
+                                 8)
     key = jax.random.PRNGKey(3)
 
     def one(k, fam):
         state = pop.init(k, fam)
-        return evaluate(fam, fam, policy_state(state.generalist), policy_state(state.specialists), None, key)
+        return evaluate(fam, fam, policy_state(state.generalist), policy_state(state.specialists), None, None, key)
 
     stacked, alone = jax.jit(lambda ks, fams: (jax.vmap(one)(ks, fams), [one(k, family) for k in ks]))(
         keys, sv.stack([family, family]))

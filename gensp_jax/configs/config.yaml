@@ -24,6 +24,8 @@ budget:
 populations:
   dr_generalist: false        # also train the domain-randomization generalist (context none, a task
                               # drawn per episode from family.train_distribution: uniform | tasks)
+  hybrid: false               # then train per-task heads on the trained generalist's frozen encoder
+  hybrid_updates: null        # the hybrid's updates after the first phase (null: trainer.updates)
 
 run:
   chunk_updates: 20           # updates per jitted chunk (one host round-trip each)
@@ -96,6 +98,9 @@ hydra:
         budget.episodes_per_update   matched_total: the generalist's episodes per update, split over the N tasks
         populations.dr_generalist    also train the domain-randomization generalist (context none, tasks drawn
                                      from family.train_distribution)
+        populations.hybrid           then per-task heads on the trained generalist's frozen encoder (a third
+                                     population, same trainer and budget as the specialists)
+        populations.hybrid_updates   the hybrid's updates after the first phase (null: trainer.updates)
         run.chunk_updates            updates per jitted chunk (one host round-trip each); divides trainer.updates
         run.checkpoint_every_chunks  chunks between checkpoints
         run.keep_checkpoints         checkpoints kept

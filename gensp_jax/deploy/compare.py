@@ -39,6 +39,7 @@ from gensp_jax.experiment.plots import _plt
 from gensp_jax.experiment.evaluation import population_returns, split_family
 from gensp_jax.experiment.rundir import RunLock, can_write, check_writable, created_dirs, read_config, write_json
 from gensp_jax.oracles import is_linear
+from gensp_jax.tasks.base import normalize_descriptor
 
 POPULATIONS = ("generalist", "specialists")
 
@@ -79,7 +80,7 @@ def episode_indices(n_tasks: int, episodes: int, n_boot: int, seed: int):
 def estimate_all(ts: TaskSet, runs: list[RunEvaluation], n_boot: int, seed: int) -> dict:
     """{(run name, population): Estimate} over every run and population, episode resamples
     shared (paired) across all of them."""
-    parts = {(r.name, pop): centered(ts, r.returns[pop]) for r in runs for pop in POPULATIONS}
+    parts = {(r.name, pop): centered(ts, G) for r in runs for pop, G in r.returns.items() if G is not None}
     reps = {k: np.empty((n_boot, ts.n_tasks)) for k in parts}
     for i, idx in episode_indices(ts.n_tasks, ts.episodes, n_boot, seed):
         for k, (offset, D) in parts.items():
@@ -158,8 +159,8 @@ def compare(ts: TaskSet, runs: list[RunEvaluation], n_boot: int = 1000, confiden
                                 "runs (paired); groups: seeds resampled, then episodes"},
         "runs": [{"name": r.name, "run_dir": r.run_dir, "step": r.step, "seed": r.seed} for r in runs],
         "groups": groups,
-        "entries": {e: {pop: describe(est[(e, pop)], ts, confidence) for pop in POPULATIONS}
-                    for e in entries},
+        "entries": {e: {pop: describe(est[(e, pop)], ts, confidence) for pop in POPULATIONS + ("hybrid",)
+                        if (e, pop) in est} for e in entries},
         "pairs": pairs(entries, est, ts, confidence),
     }
     return report, est
@@ -252,18 +253,33 @@ def evaluate_runs(run_dirs: list[str], split: str = "train", episodes: int | Non
     for run_dir, name in zip(run_dirs, names):
         exp, state, step, config = restore_run(run_dir)
         memory.check_evaluation("--episodes", exp.spec, split_family(exp, split), episodes, is_linear(exp.spec),
-                                exp.cfg.policy, dr_generalist=exp.cfg.populations.dr_generalist)
+                                exp.cfg.policy, dr_generalist=exp.cfg.populations.dr_generalist,
+                                hybrid=exp.cfg.populations.hybrid)
         G = population_returns(exp, state, split, episodes, eval_seed)
         if ts is None:
             ts = task_set(exp, G, split, episodes, eval_seed)
+        elif split_family(exp, split).n_tasks != ts.n_tasks:  # an instruction run's held-out paraphrases
+            raise ConfigError("run_dir", f"{name}'s {split} split has {split_family(exp, split).n_tasks} tasks, "
+                              f"{names[0]}'s {ts.n_tasks}; compare the runs on the train split")
         runs.append(RunEvaluation(run_dir=run_dir, name=name, step=step, seed=int(config.get("seed", 0)),
                                   config=config, data_per_task=data_per_task(exp),
-                                  returns={p: np.asarray(G[p]) for p in POPULATIONS}))
+                                  returns={p: np.asarray(G[p]) for p in POPULATIONS + ("hybrid",)
+                                           if G[p] is not None}))
         restored.append((exp, state))
     return ts, runs, restored
 
 
 # ----------------------------------------------------------------------------- deployment plans
+
+
+def physical_descriptor(exp) -> np.ndarray:
+    """`[N, C]` the training tasks' standardized physical parameters (the router's similarity
+    measure), whatever context the policy reads: an instruction policy's descriptor holds its
+    tokens, so its raw parameters are standardized here."""
+    family = exp.spec.train
+    if exp.cfg.policy.context == "instruction":
+        return normalize_descriptor(family.raw_descriptor, family.raw_descriptor)
+    return np.asarray(family.descriptor)
 
 
 def plan_run(ts: TaskSet, run: RunEvaluation, est: dict, descriptor: np.ndarray, router_cfg) -> dict:
@@ -272,7 +288,7 @@ def plan_run(ts: TaskSet, run: RunEvaluation, est: dict, descriptor: np.ndarray,
         raise ConfigError("--split", "deployment plans route the training tasks; use --split train")
     facts = router.task_facts(router_cfg, ts.n_tasks, run.data_per_task)
     plan = router.route(est[(run.name, "generalist")], est[(run.name, "specialists")], ts, descriptor,
-                        facts, router_cfg)
+                        facts, router_cfg, hybrid=est.get((run.name, "hybrid")))
     return {"format": "gensp_jax.deployment", "version": 1, "run_dir": os.path.abspath(run.run_dir),
             "step": run.step, "family": ts.family, "estimator": ts.estimator,
             "episodes_per_task": ts.episodes, **plan}
@@ -396,7 +412,7 @@ def run_compare(run_dirs: list[str], out_dir: str | None = None, split: str = "t
         plans = {}
         if writes_plans:
             for run, (exp, _) in zip(runs, restored):
-                plans[run.name] = plan_run(ts, run, est, np.asarray(exp.spec.train.descriptor), router_cfg)
+                plans[run.name] = plan_run(ts, run, est, physical_descriptor(exp), router_cfg)
             for run in runs:
                 write_json(os.path.join(run.run_dir, "deployment.json"), plans[run.name])
             report["deployment"] = {name: {"plan": p["plan"], "summary": p["summary"]} for name, p in plans.items()}

@@ -12,6 +12,13 @@ and return `action [B, act_dim] float32` (`[B] int32` for discrete actions); B i
 `policy_<kind>.json` beside them records the layout, normalization constants, routing and the
 parity check (max error against JAX, the tolerance, the inputs' sizes).
 
+An observation holding an image (`FamilySpec.obs_layout` with a part of shape (H, W, C)) is fed
+as one input per part instead of `obs`, named by the layout (`joints [B, 6]`, `depth [B, H, W,
+C]`), flattened and concatenated inside the graph; an instruction policy takes `instruction [B,
+L] int32` token ids in the descriptor's place (`input_names`; the metadata's `inputs` list
+them in order with each part's offset in the flat observation, and the vocabulary). The parity
+check feeds the same random inputs split that way.
+
 Writing: every file is staged as a hidden temp file in the output directory and `os.replace`d
 into place once all are staged (the metadata JSON last), so a reader never sees a half-written
 artifact; existing artifacts are refused unless `--force`; output directories that did not
@@ -40,7 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import export as jax_export
 
-from gensp_jax.deploy.task_policy import POLICIES, TaskPolicy, _apply, read_deployment
+from gensp_jax.deploy.task_policy import (POLICIES, TaskPolicy, _apply, has_image, obs_inputs, plan_routing,
+                                         read_deployment, routing_kind, split_observation)
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment.cli import ArgumentParser, fail, guarded
 from gensp_jax.experiment.rundir import check_writable, path_limits, temp_path, write_files
@@ -66,22 +74,77 @@ class ParityError(RuntimeError):
     """An exported graph disagrees with the JAX policy beyond the tolerance."""
 
 
+def input_specs(policy: TaskPolicy) -> tuple[tuple[str, tuple[int, ...], type], ...]:
+    """The graph's inputs in order, (name, shape past the batch axis, dtype) each: the observation
+    (`obs`, or one input per part of an observation holding an image: `task_policy.obs_inputs`),
+    `task_id`, and `descriptor` (`instruction`, int32 token ids, for an instruction policy)."""
+    lay = policy.layout
+    c = int(policy.train_descriptor.shape[1])
+    context = (("instruction", (c,), np.int32) if lay.vocabulary is not None else ("descriptor", (c,), np.float32))
+    specs = tuple((name, tuple(shape), np.float32) for name, shape in obs_inputs(lay))
+    specs += (("task_id", (), np.int32), context)
+    names = [name for name, _, _ in specs]
+    clash = [n for n in dict.fromkeys(names) if names.count(n) > 1 or n in OUTPUT_NAMES]
+    if clash:
+        raise ConfigError("family.obs_layout", f"its part {clash[0]!r} has the name of another input or output "
+                          f"of the exported graph ({', '.join(INPUT_NAMES[1:] + ('instruction',) + OUTPUT_NAMES)})")
+    return specs
+
+
+def input_names(policy: TaskPolicy) -> list[str]:
+    return [name for name, _, _ in input_specs(policy)]
+
+
+def graph_inputs(policy: TaskPolicy, obs, task_id, descriptor) -> tuple[np.ndarray, ...]:
+    """`TaskPolicy.apply`'s batch `(obs [B, obs_dim], task_id [B], descriptor [B, C])` as the
+    graph's inputs (`input_specs`: the observation split into its parts where it holds an image,
+    an instruction's token ids as int32)."""
+    lay = policy.layout
+    obs = np.asarray(obs, np.float32)
+    parts = split_observation(obs, lay.obs_layout) if has_image(lay.obs_layout) else (obs,)
+    context = np.asarray(descriptor, np.int32 if lay.vocabulary is not None else np.float32)
+    return (*parts, np.asarray(task_id, np.int32), context)
+
+
 def policy_fn(policy: TaskPolicy, gather: bool = True):
-    """`(obs [B, obs_dim], task_id [B], descriptor [B, C]) -> action`: the policy's arrays become
-    constants of the exported graph (`gather`: see `TaskPolicy.apply`)."""
-    return lambda obs, task_id, descriptor: policy.apply(obs, task_id, descriptor, gather)
+    """`(*graph inputs) -> action` (`input_specs`: obs [B, obs_dim] or its parts, task_id [B],
+    descriptor [B, C] or instruction [B, L]): the policy's arrays become constants of the
+    exported graph (`gather`: see `TaskPolicy.apply`)."""
+    n_obs = len(obs_inputs(policy.layout))
+    image = has_image(policy.layout.obs_layout)
+
+    def fn(*inputs):
+        parts, task_id, context = inputs[:n_obs], inputs[n_obs], inputs[n_obs + 1]
+        obs = jnp.concatenate([p.reshape((p.shape[0], math.prod(p.shape[1:]))) for p in parts],
+                              axis=-1) if image else parts[0]
+        return policy.apply(obs, task_id, context.astype(jnp.float32), gather)
+
+    return fn
 
 
 def random_inputs(policy: TaskPolicy, key: jax.Array, batch: int) -> tuple[np.ndarray, ...]:
-    """Random float32 observations N(0, 2^2), task ids uniform over the tasks, and descriptors
-    spread like the family's (loc + scale * N(0, 1))."""
+    """`TaskPolicy.apply`'s inputs at random: float32 observations N(0, 2^2) (images included),
+    task ids uniform over the tasks, and descriptors spread like the family's (loc + scale *
+    N(0, 1)); an instruction policy's: random sentences (token ids uniform over the words, each
+    row 0..L words long, then padding)."""
     k_obs, k_tid, k_desc = jax.random.split(key, 3)
     lay = policy.layout
     c = policy.train_descriptor.shape[1]
     obs = 2.0 * jax.random.normal(k_obs, (batch, lay.obs_dim))
     tid = jax.random.randint(k_tid, (batch,), 0, lay.n_tasks, jnp.int32)
-    desc = policy.descriptor_loc + policy.descriptor_scale * jax.random.normal(k_desc, (batch, c))
+    if lay.vocabulary is not None:
+        desc = random_tokens(k_desc, batch, c, len(lay.vocabulary))
+    else:
+        desc = policy.descriptor_loc + policy.descriptor_scale * jax.random.normal(k_desc, (batch, c))
     return tuple(np.asarray(x) for x in (obs, tid, desc.astype(jnp.float32)))
+
+
+def random_tokens(key: jax.Array, batch: int, length: int, vocab_size: int) -> jax.Array:
+    """`[batch, length]` int32: each row `n ~ U{0..length}` word ids in 1..vocab_size-1, then 0s."""
+    k_ids, k_len = jax.random.split(key)
+    ids = jax.random.randint(k_ids, (batch, length), 1, vocab_size, jnp.int32)
+    n = jax.random.randint(k_len, (batch, 1), 0, length + 1)
+    return jnp.where(jnp.arange(length) < n, ids, 0)
 
 
 def parity(reference: np.ndarray, exported: np.ndarray, tolerance: float) -> dict:
@@ -137,12 +200,10 @@ def _jax2onnx():
 def to_onnx(policy: TaskPolicy, opset: int = DEFAULT_OPSET):
     """The policy as an `onnx.ModelProto` (batch dimension symbolic, named inputs and output)."""
     j2o = _jax2onnx()
-    c = policy.train_descriptor.shape[1]
-    specs = [jax.ShapeDtypeStruct(("B", policy.layout.obs_dim), jnp.float32),
-             jax.ShapeDtypeStruct(("B",), jnp.int32), jax.ShapeDtypeStruct(("B", c), jnp.float32)]
+    specs = [jax.ShapeDtypeStruct(("B",) + shape, dtype) for _, shape, dtype in input_specs(policy)]
     with _quiet_jax2onnx():
         return j2o.to_onnx(policy_fn(policy, gather=False), specs, model_name=f"gensp_{policy.kind}", opset=opset,
-                           input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES))
+                           input_names=input_names(policy), output_names=list(OUTPUT_NAMES))
 
 
 def onnx_session(model_or_path):
@@ -153,9 +214,17 @@ def onnx_session(model_or_path):
     return ort.InferenceSession(src, providers=["CPUExecutionProvider"])
 
 
-def run_onnx(session, obs, task_id, descriptor) -> np.ndarray:
-    feeds = dict(zip(INPUT_NAMES, (np.asarray(obs, np.float32), np.asarray(task_id, np.int32),
-                                   np.asarray(descriptor, np.float32))))
+ONNX_DTYPES = {"tensor(float)": np.float32, "tensor(int32)": np.int32}
+
+
+def run_onnx(session, *inputs) -> np.ndarray:
+    """The session's action on the graph's inputs in order (`graph_inputs`; without an image or
+    an instruction: obs, task_id, descriptor)."""
+    specs = session.get_inputs()
+    if len(inputs) != len(specs):
+        raise ValueError(f"run_onnx: {len(inputs)} inputs; the graph takes {len(specs)} "
+                         f"({', '.join(i.name for i in specs)})")
+    feeds = {i.name: np.asarray(x, ONNX_DTYPES[i.type]) for i, x in zip(specs, inputs)}
     return session.run(list(OUTPUT_NAMES), feeds)[0]
 
 
@@ -190,17 +259,19 @@ def opset_range() -> tuple[int, int | None]:
 
 
 def to_stablehlo(policy: TaskPolicy, platforms=DEFAULT_PLATFORMS):
-    """`jax.export.Exported` of the policy, batch dimension symbolic, for `platforms`."""
+    """`jax.export.Exported` of the policy, batch dimension symbolic, for `platforms`. With an
+    image, specialists run select-all (`TaskPolicy.apply(gather=False)`): a conv of per-sample
+    gathered kernels is one of B feature groups, which jax.export cannot lower for a symbolic B."""
     batch, = jax_export.symbolic_shape("B")
-    c = policy.train_descriptor.shape[1]
-    specs = (jax.ShapeDtypeStruct((batch, policy.layout.obs_dim), jnp.float32),
-             jax.ShapeDtypeStruct((batch,), jnp.int32), jax.ShapeDtypeStruct((batch, c), jnp.float32))
-    return jax_export.export(jax.jit(policy_fn(policy)), platforms=tuple(platforms))(*specs)
+    specs = tuple(jax.ShapeDtypeStruct((batch,) + shape, dtype) for _, shape, dtype in input_specs(policy))
+    gather = not has_image(policy.layout.obs_layout)
+    return jax_export.export(jax.jit(policy_fn(policy, gather)), platforms=tuple(platforms))(*specs)
 
 
 def load_stablehlo(path: str):
     """(`jax.export.Exported`, metadata) of a `.stablehlo` file and the JSON beside it; call it
-    as `jax.jit(exported.call)(obs, task_id, descriptor)` (unjitted, every call re-traces)."""
+    as `jax.jit(exported.call)(obs, task_id, descriptor)` (the metadata's `inputs` in order:
+    `graph_inputs`; unjitted, every call re-traces)."""
     with open(path, "rb") as f:
         exported = jax_export.deserialize(bytearray(f.read()))
     meta_path = os.path.splitext(path)[0] + ".json"
@@ -253,8 +324,9 @@ def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int 
             raise ConfigError("--format", f"unknown {f!r}; allowed: {', '.join(FORMATS)}, all")
     names = artifact_names(policy.kind, formats)
     check_out(out_dir, names, force)
-    inputs = random_inputs(policy, jax.random.PRNGKey(seed), batch)
-    reference = np.asarray(_apply(policy, *inputs))  # what TaskPolicy.act computes
+    flat = random_inputs(policy, jax.random.PRNGKey(seed), batch)
+    reference = np.asarray(_apply(policy, *flat))  # what TaskPolicy.act computes
+    inputs = graph_inputs(policy, *flat)  # the same, as the graphs take them (an image's own input)
     meta = {**policy.metadata(), "source": source or {}, "artifacts": {}}
     blobs = {}
     if "onnx" in formats:
@@ -273,7 +345,7 @@ def export_policy(policy: TaskPolicy, out_dir: str, formats=FORMATS, opset: int 
         meta["artifacts"]["stablehlo"] = {"file": f"policy_{policy.kind}.stablehlo", "platforms": list(platforms),
                                           "jax": jax.__version__, "parity": result,
                                           "load": "jax.jit(jax.export.deserialize(bytearray(open(f, 'rb')"
-                                                  ".read())).call)(obs, task_id, descriptor)"}
+                                                  f".read())).call)({', '.join(input_names(policy))})"}
         blobs[meta["artifacts"]["stablehlo"]["file"]] = bytes(blob)
     blobs[f"policy_{policy.kind}.json"] = json.dumps(meta, indent=1).encode()
     assert list(blobs) == names, (list(blobs), names)
@@ -318,16 +390,14 @@ def _expected_kind(run_dir: str, policy: str) -> str | None:
     """The kind `TaskPolicy.load(run_dir, policy)` will give, from the flags and deployment.json
     alone (no restore); None where that file cannot tell (the load then reports it)."""
     if policy != "deployed":
-        return policy
+        return routing_kind([True], "hybrid") if policy == "hybrid" else policy
     try:
-        mask = np.asarray(read_deployment(run_dir)["use_specialist"], bool)
+        use, per_task = plan_routing(read_deployment(run_dir))
     except ConfigError:
         raise
     except (ValueError, KeyError, TypeError, OSError):
         return None
-    if mask.ndim != 1 or not mask.size:
-        return None
-    return "specialists" if mask.all() else ("hybrid" if mask.any() else "generalist")
+    return routing_kind(use, per_task) if use else None
 
 
 def check_flags(tolerance: float, opset: int, platforms: str, formats) -> tuple[str, ...]:
@@ -383,7 +453,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("run_dir")
     parser.add_argument("--format", default="all", choices=FORMATS + ("all",))
     parser.add_argument("--policy", default="deployed", choices=POLICIES,
-                        help="deployed: the routed plan of RUN_DIR/deployment.json (gensp-compare)")
+                        help="deployed: the routed plan of RUN_DIR/deployment.json (gensp-compare); hybrid: the "
+                             "hybrid population's heads (populations.hybrid) on every task")
     parser.add_argument("--out", default=None,
                         help="output directory (default RUN_DIR/export); created (with its parents) when writing")
     parser.add_argument("--force", action="store_true",

@@ -37,7 +37,7 @@ from gensp_jax.configs import CONFIG_DIR
 from gensp_jax.errors import ConfigError
 
 CRITERIA = ("worst_case_floor", "data_scarcity", "dynamics_similarity", "mean_regret")
-PLANS = ("generalist", "specialists", "hybrid")
+PLANS = ("generalist", "specialists", "hybrid", "hybrid_heads")  # hybrid: the generalist on some tasks
 STATISTICS = ("mean", "worst", "q10")
 # Beside the Hydra groups, not one of them: the router's config is not part of a training run's.
 DEFAULTS_PATH = os.path.join(CONFIG_DIR, "deploy.yaml")
@@ -273,44 +273,88 @@ def decide_task(gen: dict, spec: dict, j_ref: float, floor: float, safety: bool,
                f"{regret:.2%} <= max_regret_rel {cfg.max_regret_rel:.2%}: one policy serves it", meets)
 
 
+def consider_hybrid(d: dict, h: dict, s: dict, j_ref: float, floor: float, safety: bool, cfg: RouterConfig) -> dict:
+    """A task that `decide_task` gave its specialist may go to its hybrid head instead (the trained
+    generalist's frozen encoder with a per-task head, `populations.hybrid`: one perception model
+    for every task): when the head is within `max_regret_rel` of the specialist and meets the
+    task's floor; `h`, `s`: {"J", "lo", "hi"}, read at the lower bounds on safety-critical tasks.
+    `route` takes the heads only where every such task of the plan passes."""
+    stat = "lo" if safety else "J"
+    if d["policy"] != "specialist" or (not math.isnan(floor) and h[stat] < floor):
+        return d
+    loss = relative_regret(h[stat], s[stat], j_ref)
+    if loss > cfg.max_regret_rel:
+        return d
+    return {**d, "policy": "hybrid", "reason": d["reason"] + f"; the hybrid head (the generalist's frozen encoder) "
+            f"is within {loss:.2%} <= max_regret_rel {cfg.max_regret_rel:.2%} of the specialist: it serves the "
+            "task on the shared perception"}
+
+
 def route(gen: Estimate, spec: Estimate, ts: TaskSet, descriptor: np.ndarray, facts: TaskFacts,
-          cfg: RouterConfig) -> dict:
+          cfg: RouterConfig, hybrid: Estimate | None = None) -> dict:
     """The deployment plan of one run: per-task decisions with expected returns and intervals,
-    and the mean / worst / q10 of the plan against all-generalist and all-specialists."""
+    and the mean / worst / q10 of the plan against all-generalist and all-specialists (and the
+    all-hybrid-heads plan where the run trained the hybrid: `consider_hybrid` per task)."""
     c = cfg.confidence
     ratio = dissimilarity(descriptor)
     ref = (ts.oracle_J if ts.oracle_J is not None else np.maximum(gen.J, spec.J))
-    tasks, use_spec = [], np.zeros(ts.n_tasks, bool)
+    tasks, heads = [], []
     for i in range(ts.n_tasks):
         g = interval(gen.J[i], gen.replicates[:, i], c)
         s = interval(spec.J[i], spec.replicates[:, i], c)
-        d = decide_task(g, s, float(ref[i]), float(facts.floor[i]), bool(facts.safety[i]),
-                        float(facts.data[i]), float(ratio[i]), cfg)
-        use_spec[i] = d["policy"] == "specialist"
+        floor, safety = float(facts.floor[i]), bool(facts.safety[i])
+        d = decide_task(g, s, float(ref[i]), floor, safety, float(facts.data[i]), float(ratio[i]), cfg)
+        h = None if hybrid is None else interval(hybrid.J[i], hybrid.replicates[:, i], c)
+        with_head = d if h is None else consider_hybrid(d, h, s, float(ref[i]), floor, safety, cfg)
         tasks.append({**{k: v for k, v in ts.tasks[i].items() if k != "nearest_train_task"}, **d,
-                      "expected_return": s if use_spec[i] else g, "generalist": g, "specialist": s,
+                      "generalist": g, "specialist": s, **({} if h is None else {"hybrid": h}),
                       "reference_J": float(ref[i]), "regret_rel": relative_regret(g["J"], s["J"], float(ref[i])),
                       "dissimilarity": float(ratio[i]),
                       "facts": {"floor": None if math.isnan(facts.floor[i]) else float(facts.floor[i]),
                                 "safety": bool(facts.safety[i]), "data": float(facts.data[i])}})
-    plan = Estimate(J=np.where(use_spec, spec.J, gen.J),
-                    replicates=np.where(use_spec[None], spec.replicates, gen.replicates))
-    kind = "specialists" if use_spec.all() else ("hybrid" if use_spec.any() else "generalist")
-    described = {name: describe(e, ts, c) for name, e in (("plan", plan), ("generalist", gen), ("specialists", spec))}
+        heads.append(with_head)
+    # One kind of per-task policy per plan (a deployment holds two parameter sets): the hybrid's
+    # heads where every task that needs its own policy is served by its head, else the specialists.
+    routed = [t["policy"] == "specialist" for t in tasks]
+    if any(routed) and all(h["policy"] == "hybrid" for h, r in zip(heads, routed) if r):
+        tasks = [{**t, **h} for t, h in zip(tasks, heads)]
+    for t in tasks:
+        t["expected_return"] = t[t["policy"]]
+    chosen = np.asarray([t["policy"] for t in tasks])
+    options = {"generalist": gen, "specialist": spec, **({} if hybrid is None else {"hybrid": hybrid})}
+    idx, tasks_axis = _index(chosen, options), np.arange(ts.n_tasks)
+    reps = np.stack([e.replicates for e in options.values()])  # [K, B, N]
+    plan = Estimate(J=np.stack([e.J for e in options.values()])[idx, tasks_axis],
+                    replicates=reps[idx[None, :], np.arange(reps.shape[1])[:, None], tasks_axis[None, :]])
+    kind = ("generalist" if (chosen == "generalist").all() else "specialists" if (chosen == "specialist").all()
+            else "hybrid_heads" if (chosen == "hybrid").all() else "hybrid")
+    rows = [("plan", plan), ("generalist", gen), ("specialists", spec)] + ([] if hybrid is None else [("hybrid", hybrid)])
+    described = {name: describe(e, ts, c) for name, e in rows}
     summary = {name: {k: d[k] for k in ("mean", "worst", "q10")} for name, d in described.items()}
-    return {"plan": kind, "summary": plan_sentence(kind, tasks), "use_specialist": use_spec.tolist(),
-            "tasks": tasks, "expected": summary,
+    return {"plan": kind, "summary": plan_sentence(kind, tasks), "use_specialist": (chosen == "specialist").tolist(),
+            "policy_per_task": chosen.tolist(), "tasks": tasks, "expected": summary,
             "thresholds": {k: getattr(cfg, k) for k in ("max_regret_rel", "min_specialist_data",
                                                         "max_dissimilarity", "confidence")},
             "reference": ts.oracle if ts.oracle_J is not None else "better of the two populations"}
 
 
+def _index(chosen: np.ndarray, options: dict) -> np.ndarray:
+    """`[N]` index of each task's chosen policy among `options`' keys."""
+    names = list(options)
+    return np.asarray([names.index(c) for c in chosen], np.int64)
+
+
 def plan_sentence(kind: str, tasks: list[dict]) -> str:
     """One line a person reads first."""
-    spec = [t for t in tasks if t["policy"] == "specialist"]
     if kind == "generalist":
         return "generalist on every task"
     if kind == "specialists":
         return "specialists on every task"
-    parts = ", ".join(f"task {t['task']} ({t['criterion']})" for t in spec)
-    return f"hybrid: generalist backbone, specialists on {parts}"
+    if kind == "hybrid_heads":
+        return "hybrid heads (the generalist's frozen encoder, a head per task) on every task"
+    parts = []
+    for policy, label in (("specialist", "specialists"), ("hybrid", "hybrid heads")):
+        mine = [t for t in tasks if t["policy"] == policy]
+        if mine:
+            parts.append(f"{label} on " + ", ".join(f"task {t['task']} ({t['criterion']})" for t in mine))
+    return "hybrid: generalist backbone, " + "; ".join(parts)

@@ -17,12 +17,13 @@ from gensp_jax import sweep_vmap as sv
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import memory
 from gensp_jax.experiment.checkpoint import Checkpointer
-from gensp_jax.experiment.config import ExperimentConfig, lane_steps, validate
+from gensp_jax.experiment.config import ExperimentConfig, hybrid_updates, lane_steps, main_updates, validate
 from gensp_jax.experiment.programs import ProgramCache
 from gensp_jax.experiment.rundir import read_config
 from gensp_jax.oracles import is_linear
 from gensp_jax.population import make_population
 from gensp_jax.tasks import FamilySpec, TaskFamily, family_builder
+from gensp_jax.tasks.instructions import with_instruction_context
 from gensp_jax.tasks.randomized import randomized, training_tasks_sampler
 from gensp_jax.tasks.registry import is_ours
 from gensp_jax.train import bc, ppo
@@ -48,12 +49,19 @@ class Experiment:
     demos_meta: dict | None = None
     layout: sharding.Layout | None = None  # the device mesh and the state's shardings on it
     dr_generalist: Trainer | None = None   # the domain-randomization generalist (populations.dr_generalist)
+    hybrids: tuple[Trainer, ...] | None = None  # the hybrid's heads, one per embodiment (populations.hybrid)
 
     @property
     def specialist(self) -> Trainer:
         """One specialist's trainer, for acting: every embodiment's specialist is the same network
         over the common spaces, so their `act` is one function."""
         return self.specialists[0]
+
+    @property
+    def hybrid(self) -> Trainer | None:
+        """One hybrid head's trainer, for acting (one function over every embodiment, as
+        `specialist`); None without a hybrid."""
+        return None if self.hybrids is None else self.hybrids[0]
 
     def abstract_state(self):
         return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(self.cfg.seed), self.train_family)
@@ -62,7 +70,10 @@ class Experiment:
 def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
                    layout: sharding.Layout | None = None) -> tuple[Trainer, tuple[Trainer, ...]]:
     """(generalist, specialists: one specialist's trainer per embodiment) for the configured
-    algorithm and budget; with a `layout`, their lane batches are sharded over its mesh."""
+    algorithm and budget; with a `layout`, their lane batches are sharded over its mesh. The
+    policy is bound to the family's facts first (`PolicyConfig.bind`: its observation layout,
+    its vocabulary)."""
+    policy = cfg.policy.bind(spec)
     env, n, b, name = spec.env, spec.train.n_tasks, cfg.budget, cfg.trainer_name
     members = env.members or (env,)  # several embodiments: a specialist env each
     lanes_gen, lanes_spec = ((layout.generalist_lanes, layout.specialist_lanes) if layout is not None
@@ -71,18 +82,18 @@ def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
         if env.n_actions:
             raise ConfigError("trainer.name", f"diffrollout backpropagates through the dynamics; {spec.name} "
                               "has discrete actions: use ppo, bc or bc_rl")
-        weight = cfg.policy.head_penalty
-        return (make_diffrollout(cfg.trainer, env, cfg.policy.build(env.act_dim, n), b.generalist_episodes, weight,
+        weight = policy.head_penalty
+        return (make_diffrollout(cfg.trainer, env, policy.build(env.act_dim, n), b.generalist_episodes, weight,
                                  lanes_gen),
-                tuple(make_diffrollout(cfg.trainer, m, cfg.policy.build(m.act_dim, n, specialist=True),
+                tuple(make_diffrollout(cfg.trainer, m, policy.build(m.act_dim, n, specialist=True),
                                        b.specialist_episodes, weight, lanes_spec) for m in members))
     make = {"ppo": ppo.make_ppo, "bc_rl": bc.make_bc_rl}.get(name)
     if make is not None:  # shape constraints the schema cannot see (minibatches vs batch) raise ConfigError
-        return (make(cfg.trainer, env, cfg.policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
-                tuple(make(cfg.trainer, m, cfg.policy, n, b.specialist_episodes, specialist=True,
+        return (make(cfg.trainer, env, policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
+                tuple(make(cfg.trainer, m, policy, n, b.specialist_episodes, specialist=True,
                            shard_lanes=lanes_spec) for m in members))
-    return (bc.make_bc(cfg.trainer, env, cfg.policy, n),
-            tuple(bc.make_bc(cfg.trainer, m, cfg.policy, n, True) for m in members))
+    return (bc.make_bc(cfg.trainer, env, policy, n),
+            tuple(bc.make_bc(cfg.trainer, m, policy, n, True) for m in members))
 
 
 def build_dr_generalist(cfg: ExperimentConfig, spec: FamilySpec, layout: sharding.Layout | None = None):
@@ -111,6 +122,24 @@ def build_dr_generalist(cfg: ExperimentConfig, spec: FamilySpec, layout: shardin
     dr_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, context="none", head=head))
     gen, _ = build_trainers(dr_cfg, dataclasses.replace(spec, env=randomized(spec.env, sample)), layout)
     return gen
+
+
+def build_hybrid(cfg: ExperimentConfig, spec: FamilySpec, layout: sharding.Layout | None = None):
+    """The hybrid's heads' trainers (`populations.hybrid`), one per embodiment: the specialists'
+    algorithm and budget for `hybrid_updates` updates, on a policy whose shared encoder is frozen
+    (its gradients stopped; `population.graft_encoder` writes the trained generalist's into it);
+    None when not asked for."""
+    if not cfg.populations.hybrid:
+        return None
+    if not cfg.policy.encoder:
+        raise ConfigError("populations.hybrid", "freezes the generalist's shared encoder, and policy.encoder is "
+                          "empty: give it widths (policy.encoder=[64]) or cnn")
+    trainer = dataclasses.replace(cfg.trainer, updates=hybrid_updates(cfg))
+    if getattr(trainer, "bc_pretrain_updates", 0) > trainer.updates:
+        raise ConfigError("populations.hybrid_updates", f"{trainer.updates} is fewer than "
+                          f"trainer.bc_pretrain_updates={trainer.bc_pretrain_updates}")
+    heads_cfg = dataclasses.replace(cfg, trainer=trainer, policy=dataclasses.replace(cfg.policy, freeze_encoder=True))
+    return build_trainers(heads_cfg, spec, layout)[1]
 
 
 # ----------------------------------------------------------------------------- demonstrations
@@ -207,13 +236,21 @@ def build_layout(cfg: ExperimentConfig, spec: FamilySpec) -> sharding.Layout:
 
 def build_family(cfg: ExperimentConfig) -> FamilySpec:
     """The configured family. Its builder raises `ConfigError` for values it alone can judge (a
-    reward table of the wrong shape); any other `ValueError` of a builder is about its values."""
+    reward table of the wrong shape); any other `ValueError` of a builder is about its values.
+    With `policy.context=instruction` the families' descriptors are the tasks' instruction
+    tokens (`tasks.instructions.with_instruction_context`)."""
     try:
-        return family_builder(cfg.family, allow_targets=True)(**cfg.family_kwargs)  # `cfg` is validated
+        spec = family_builder(cfg.family, allow_targets=True)(**cfg.family_kwargs)  # `cfg` is validated
     except ConfigError:
         raise
     except ValueError as e:
         raise ConfigError("family", str(e)) from None
+    if cfg.policy.context != "instruction":
+        return spec
+    if spec.instructions is None:
+        raise ConfigError("policy.context", f"instruction: family {spec.name} declares no task instructions "
+                          "(families that do: reacher_depth)")
+    return with_instruction_context(spec)
 
 
 def check_memory(cfg: ExperimentConfig, spec: FamilySpec | None = None, training: bool = True) -> None:
@@ -231,7 +268,8 @@ def check_memory(cfg: ExperimentConfig, spec: FamilySpec | None = None, training
             memory.check_training(cfg, spec, lane_steps(cfg.trainer, spec.env.horizon),
                                   keeps_dynamics=cfg.trainer_name == "diffrollout")
         memory.check_evaluation("eval.episodes", spec, spec.train, cfg.eval.episodes, is_linear(spec), cfg.policy,
-                                dr_generalist=cfg.populations.dr_generalist)
+                                dr_generalist=cfg.populations.dr_generalist,
+                                hybrid=cfg.populations.hybrid)
 
 
 def build(cfg: ExperimentConfig, for_training: bool = True, demos: bool = True) -> Experiment:
@@ -247,11 +285,13 @@ def build(cfg: ExperimentConfig, for_training: bool = True, demos: bool = True) 
     layout = build_layout(cfg, spec)
     gen, specialists = build_trainers(cfg, spec, layout)
     dr = build_dr_generalist(cfg, spec, layout)
+    hybrids = build_hybrid(cfg, spec, layout)
     family, meta = spec.train, None
     if cfg.trainer_name in DEMO_TRAINERS and for_training and demos:
         family, meta = attach_demos(cfg, spec)
-    population = make_population(gen, specialists, spmd_axis_name=sharding.TASK_AXIS, dr_generalist=dr)
-    return Experiment(cfg, spec, family, gen, specialists, population, meta, layout, dr)
+    population = make_population(gen, specialists, spmd_axis_name=sharding.TASK_AXIS, dr_generalist=dr,
+                                 hybrid=hybrids, main_updates=main_updates(cfg))
+    return Experiment(cfg, spec, family, gen, specialists, population, meta, layout, dr, hybrids)
 
 
 def build_points(cfgs) -> list[Experiment]:

@@ -50,16 +50,22 @@ def all_finite(tree) -> bool:
 
 def nonfinite_members(state) -> list[str]:
     """Which population members hold non-finite values: "generalist", "specialist 3", ...,
-    "dr_generalist"."""
+    "dr_generalist", "hybrid head 2"."""
     out = [] if all_finite(state.generalist) else ["generalist"]
+    dr, hybrid = getattr(state, "dr_generalist", None), getattr(state, "hybrid", None)
+    return out + [f"specialist {i}" for i in _nonfinite_tasks(state.specialists)] + (
+        [] if dr is None or all_finite(dr) else ["dr_generalist"]) + (
+        [] if hybrid is None else [f"hybrid head {i}" for i in _nonfinite_tasks(hybrid)])
+
+
+def _nonfinite_tasks(per_task) -> np.ndarray:
+    """Indices i of the per-task states (leaves `[N, ...]`) holding a NaN or an inf."""
     bad = np.zeros((), bool)
-    for x in jax.tree.leaves(state.specialists):
+    for x in jax.tree.leaves(per_task):
         x = np.asarray(x)
         if np.issubdtype(x.dtype, np.floating) and x.ndim:
             bad = bad | ~np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)
-    dr = getattr(state, "dr_generalist", None)
-    return out + [f"specialist {i}" for i in np.flatnonzero(bad)] + (
-        [] if dr is None or all_finite(dr) else ["dr_generalist"])
+    return np.flatnonzero(bad)
 
 
 def state_digest(tree) -> str:

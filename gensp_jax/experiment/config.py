@@ -14,7 +14,7 @@ import os
 from typing import Any, Mapping
 
 from gensp_jax.errors import ConfigError, bounded, check_finite_tree, check_range, field_range
-from gensp_jax.policies.networks import ACTIVATIONS, CONTEXTS, HEADS, PolicyConfig
+from gensp_jax.policies.networks import ACTIVATIONS, CNN, CONTEXTS, HEADS, PolicyConfig, is_internal
 from gensp_jax.sharding import MeshConfig, mesh_config
 from gensp_jax.tasks import PARAMETER_RANGES, TASK_LISTS, TRAIN_DISTRIBUTIONS, family_builder
 from gensp_jax.train.bc import BCConfig, BCRLConfig
@@ -84,9 +84,34 @@ class PopulationsConfig:
 
     dr_generalist: the field's usual generalist as a baseline: context `none`, each episode on
     task parameters drawn from `family.train_distribution`, as many episodes per update as the
-    generalist; evaluated on the same tasks, in the same report."""
+    generalist; evaluated on the same tasks, in the same report.
+    hybrid: the lesson's deployment hybrid as a third population: the trained generalist's
+    shared encoder f_phi frozen, a per-task head (a specialist's head, vmapped over the tasks)
+    trained on its features by the same trainer and budget as the specialists, for
+    `hybrid_updates` updates (None: trainer.updates) after the first phase, in the same
+    program."""
 
     dr_generalist: bool = False
+    hybrid: bool = False
+    hybrid_updates: int | None = None  # None: trainer.updates
+
+
+def main_updates(cfg: "ExperimentConfig") -> int:
+    """Updates of the first phase: the generalist, the specialists (and the DR generalist)."""
+    return cfg.trainer.updates
+
+
+def total_updates(cfg: "ExperimentConfig") -> int:
+    """A run's updates: the first phase's, then the hybrid's heads' (`populations.hybrid`)."""
+    return cfg.trainer.updates + hybrid_updates(cfg)
+
+
+def hybrid_updates(cfg: "ExperimentConfig") -> int:
+    """Updates of the hybrid's per-task heads after the generalist has trained (0: no hybrid)."""
+    p = cfg.populations
+    if not p.hybrid:
+        return 0
+    return cfg.trainer.updates if p.hybrid_updates is None else p.hybrid_updates
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,8 +223,9 @@ def _check_type(field: str, value, default):
 
 
 def _dataclass_from(cls, group: str, values: Mapping, skip=("name",)):
-    """Build `cls` from `values`, rejecting unknown keys and values of the wrong kind."""
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    """Build `cls` from `values`, rejecting unknown keys and values of the wrong kind (fields
+    marked internal, set by code alone, are unknown keys here)."""
+    fields = {f.name: f for f in dataclasses.fields(cls) if not is_internal(f)}
     kwargs = {}
     for key, v in values.items():
         if key in skip:
@@ -283,14 +309,40 @@ def _family_consistency(name: str, params, values: Mapping) -> None:
                           "return is 0): give one of them a value > 0")
 
 
+def _encoder(v):
+    """`policy.encoder`: a list of positive MLP widths (a tuple) or exactly "cnn"."""
+    if v == CNN:
+        return CNN
+    if isinstance(v, (list, tuple)) and all(_is_int(w) and w > 0 for w in v):
+        return tuple(v)
+    raise ConfigError("policy.encoder", f"must be a list of positive integers (MLP widths) or \"{CNN}\", got {v!r}")
+
+
+def _cnn_sizes(policy: PolicyConfig) -> None:
+    """The conv stack's lists: one channel count, kernel and stride per convolution."""
+    n = len(policy.cnn_channels)
+    for key in ("cnn_channels", "cnn_kernels", "cnn_strides"):
+        sizes = getattr(policy, key)
+        if not sizes or not all(_is_int(v) and v > 0 for v in sizes):
+            raise ConfigError(f"policy.{key}", f"must be a list of at least one positive integer, got {list(sizes)!r}")
+        if len(sizes) != n:
+            raise ConfigError(f"policy.{key}", f"{len(sizes)} entries; policy.cnn_channels has {n} (one per "
+                              "convolution)")
+    for width in policy.cnn_dense:
+        _positive_int("policy.cnn_dense", width)
+
+
 def _policy(values: Mapping) -> PolicyConfig:
-    policy = _dataclass_from(PolicyConfig, "policy", values)
+    values = dict(values)
+    encoder = _encoder(values.pop("encoder", ()))
+    policy = dataclasses.replace(_dataclass_from(PolicyConfig, "policy", values), encoder=encoder)
     _choice("policy.context", policy.context, CONTEXTS)
     _choice("policy.head", policy.head, HEADS)
     _choice("policy.activation", policy.activation, tuple(ACTIVATIONS))
-    for key in ("encoder", "head_hidden", "context_hidden"):
+    for key in ("head_hidden", "context_hidden"):
         for width in getattr(policy, key):
             _positive_int(f"policy.{key}", width)
+    _cnn_sizes(policy)
     return policy
 
 
@@ -311,6 +363,17 @@ def _trainer(values: Mapping):
         if not all(_is_int(c) and c >= 1 for c in (counts if isinstance(counts, tuple) else (counts,))):
             raise ConfigError("trainer.demos_per_task", f"must be a positive integer or a list of them, got {counts!r}")
     return name, trainer
+
+
+def _check_hybrid(populations: PopulationsConfig, trainer, run: RunConfig) -> None:
+    if populations.hybrid and populations.hybrid_updates is not None:
+        _positive_int("populations.hybrid_updates", populations.hybrid_updates)
+        if populations.hybrid_updates % run.chunk_updates:
+            raise ConfigError("run.chunk_updates", f"{run.chunk_updates} must divide populations.hybrid_updates="
+                              f"{populations.hybrid_updates} (a chunk never spans the two phases)")
+    if populations.hybrid and getattr(trainer, "normalize_obs", False):
+        raise ConfigError("populations.hybrid", "the frozen encoder reads observations through the generalist's "
+                          "normalizer, which trainer.normalize_obs=true keeps updating: set it false")
 
 
 def lane_steps(trainer, horizon: int) -> int:
@@ -374,6 +437,7 @@ def validate(cfg: Mapping, allow_targets: bool = False) -> ExperimentConfig:
     if trainer.updates % run.chunk_updates:
         raise ConfigError("run.chunk_updates", f"{run.chunk_updates} must divide trainer.updates="
                           f"{trainer.updates} (every chunk runs the same compiled program)")
+    _check_hybrid(populations, trainer, run)
     evaluation = _dataclass_from(EvalConfig, "eval", cfg.get("eval", {}), skip=())
     seed = cfg.get("seed", 0)
     if not _is_int(seed) or not 0 <= seed < 2**63:
@@ -417,12 +481,18 @@ RESUMABLE_KEYS = ("run_dir", "run", "eval", "name", "hydra", "mesh", "logger")
 
 def training_identity(cfg: Mapping) -> dict:
     """The part of a config that must match for a checkpoint to be resumed or restored (a run
-    written before `populations` existed trained none beside the two populations; without a DR
-    generalist, `family.train_distribution` is unused)."""
+    written before `populations` or one of its keys existed trained none of those members, so
+    missing keys read as their defaults; without a DR generalist, `family.train_distribution` is
+    unused)."""
     out = {k: v for k, v in cfg.items() if k not in RESUMABLE_KEYS}
-    if out.get("populations") in (None, {}, dataclasses.asdict(PopulationsConfig())):
-        out.pop("populations", None)
-    if "populations" not in out and isinstance(out.get("family"), Mapping):  # no DR generalist: unused
+    default = dataclasses.asdict(PopulationsConfig())
+    pops = out.get("populations")
+    if pops is None or (isinstance(pops, Mapping) and {**default, **pops} == default):
+        out.pop("populations", None)  # written before a member existed, or every member at its default
+    elif isinstance(pops, Mapping):
+        out["populations"] = {**default, **pops}
+    dr = isinstance(pops, Mapping) and bool(pops.get("dr_generalist"))
+    if not dr and isinstance(out.get("family"), Mapping):  # no DR generalist: unused
         out["family"] = tasks_of(out["family"])
     return out
 

@@ -21,7 +21,7 @@ from gensp_jax import sharding
 from gensp_jax import sweep_vmap as sv
 from gensp_jax.errors import NonFiniteState
 from gensp_jax.experiment.build import Experiment, program_cache
-from gensp_jax.experiment.config import lane_steps
+from gensp_jax.experiment.config import hybrid_updates, lane_steps
 from gensp_jax.experiment.rundir import write_text
 from gensp_jax.oracles import linear_baselines, oracle_returns
 from gensp_jax.tasks import FamilySpec, TaskFamily
@@ -32,28 +32,30 @@ def split_family(exp: Experiment, split: str) -> TaskFamily:
     return exp.spec.train if split == "train" else exp.spec.heldout
 
 
-def _returns(gen_act, spec_act, dr_act, env, name, oracle, episodes, train, family, gen_state, specialists,
-             dr_state, key, n_train=None):
+def _returns(gen_act, spec_act, dr_act, hybrid_act, env, name, oracle, episodes, train, family, gen_state,
+             specialists, dr_state, hybrid_state, key, n_train=None):
     """All evaluation rollouts of one point (common random numbers) and its exact oracle values:
-    (G_gen, G_spec, G_opt, J_opt, baselines, G_dr). Task i is played by specialist
+    (G_gen, G_spec, G_opt, J_opt, baselines, G_dr, G_hybrid). Task i is played by specialist
     `family.task_ids[i]` (the nearest training task on held-out splits), which sees task id 0:
-    its context is none; the domain-randomization generalist (`dr_act`, None: not trained) on the
-    same episodes. n_train: the point's real training tasks when `train` is padded (a sweep
-    group); None: all of them."""
-    spec_states, spec_family = ev.specialists_on(family, specialists)
+    its context is none, and so by that task's hybrid head (`hybrid_act`, None: not trained);
+    the domain-randomization generalist (`dr_act`, None: not trained) on the same episodes.
+    n_train: the point's real training tasks when `train` is padded (a sweep group); None: all
+    of them."""
+    per_task = lambda act, states: ev.task_returns(env, ev.trainer_policy_fn(act), *ev.specialists_on(family, states),
+                                                   key, episodes, per_task_params=True)
     G_gen = ev.task_returns(env, ev.trainer_policy_fn(gen_act), gen_state, family, key,
                             episodes, per_task_params=False)
-    G_spec = ev.task_returns(env, ev.trainer_policy_fn(spec_act), spec_states, spec_family,
-                             key, episodes, per_task_params=True)
+    G_spec = per_task(spec_act, specialists)
     G_dr = None if dr_act is None else ev.task_returns(env, ev.trainer_policy_fn(dr_act), dr_state, family, key,
                                                        episodes, per_task_params=False)
+    G_hybrid = None if hybrid_act is None else per_task(hybrid_act, hybrid_state)
     if oracle != "lqr":
-        return G_gen, G_spec, None, None, None, G_dr
+        return G_gen, G_spec, None, None, None, G_dr, G_hybrid
     G_opt = ev.task_returns(env, ev.riccati_policy_fn, ev.riccati_gains(env, family), family, key,
                             episodes, per_task_params=True)
     spec = FamilySpec(name, env, train, family)
     return (G_gen, G_spec, G_opt, oracle_returns(spec, family), linear_baselines(spec, family, n_train=n_train),
-            G_dr)
+            G_dr, G_hybrid)
 
 
 def _point_families(exps, split: str):
@@ -68,7 +70,7 @@ def _point_families(exps, split: str):
 def evaluation_program(exps, state, split: str = "train", episodes: int | None = None):
     """The evaluation of `split` compiled ahead of time for population states shaped like
     `state` (arrays or ShapeDtypeStructs): `program(state, key) -> (G_gen, G_spec, G_opt, J_opt,
-    baselines, G_dr)` (see `_returns`). `exps`: one `Experiment` (`state` unstacked) or a sweep group's list of them
+    baselines, G_dr, G_hybrid)` (see `_returns`). `exps`: one `Experiment` (`state` unstacked) or a sweep group's list of them
     (`state` stacked `[P, ...]`, outputs `[P, N_max, ...]`; `point_returns` takes point i's).
     One point runs through the run's program cache; the host loop compiles it in a thread
     while training runs."""
@@ -76,11 +78,13 @@ def evaluation_program(exps, state, split: str = "train", episodes: int | None =
     exp = exps if single else exps[0]
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     dr_act = None if exp.dr_generalist is None else exp.dr_generalist.act
-    statics = (exp.generalist.act, exp.specialist.act, dr_act, exp.spec.env, exp.spec.name, ev.oracle_kind(exp.spec),
-               episodes)
+    hybrid_act = None if exp.hybrid is None else exp.hybrid.act
+    statics = (exp.generalist.act, exp.specialist.act, dr_act, hybrid_act, exp.spec.env, exp.spec.name,
+               ev.oracle_kind(exp.spec), episodes)
     fn = functools.partial(_returns, *statics)
     key = jax.eval_shape(jax.random.PRNGKey, 0)
-    states = lambda s: (policy_state(s.generalist), policy_state(s.specialists), policy_state(s.dr_generalist))
+    states = lambda s: (policy_state(s.generalist), policy_state(s.specialists), policy_state(s.dr_generalist),
+                        policy_state(s.hybrid))
     if single:
         args = (exp.spec.train, split_family(exp, split), *states(state), key)
         programs = program_cache(exp)
@@ -88,7 +92,7 @@ def evaluation_program(exps, state, split: str = "train", episodes: int | None =
                     else programs.compile(f"eval/{split}/{episodes}", fn, args))
         return lambda s, k: compiled(exp.spec.train, split_family(exp, split), *states(s), k)
     train, family, n_train = _point_families(exps, split)
-    over_points = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, None, 0))
+    over_points = jax.vmap(fn, in_axes=(0, 0, 0, 0, 0, 0, None, 0))
     compiled = jax.jit(over_points).lower(train, family, *states(state), key, n_train).compile()
     return lambda s, k: compiled(train, family, *states(s), k, n_train)
 
@@ -114,15 +118,17 @@ def population_returns(exp: Experiment, state, split: str = "train", episodes: i
     `specialists` `[N, E]` (held-out tasks: the nearest training task's specialist) and, on
     linear families, the Riccati policy's `optimal` `[N, E]` on the same episodes, the exact
     `oracle_J` `[N]` and the classical `baselines` (name -> `[N]`); None elsewhere; the
-    domain-randomization generalist's `dr_generalist` `[N, E]` where it was trained, else None.
-    `program`: this split's `evaluation_program` if already compiled."""
+    domain-randomization generalist's `dr_generalist` and the hybrid's `hybrid` `[N, E]` where they
+    were trained (the hybrid: once its heads have, after the first phase), else None. `program`: this split's `evaluation_program` if already compiled."""
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     # The evaluation runs on one device (several hosts: every process evaluates the whole state).
     state = jax.device_put(sharding.fully_addressable(state), jax.devices()[0])
     program = program or evaluation_program(exp, state, split, episodes)
-    G_gen, G_spec, G_opt, J_opt, baselines, G_dr = jax.device_get(program(state, key))
+    G_gen, G_spec, G_opt, J_opt, baselines, G_dr, G_hybrid = jax.device_get(program(state, key))
+    if state.hybrid is not None and not np.any(np.asarray(state.hybrid.step) > 0):
+        G_hybrid = None  # a checkpoint of the first phase: the heads have not trained yet
     return {"generalist": G_gen, "specialists": G_spec, "optimal": G_opt, "oracle_J": J_opt,
-            "baselines": baselines, "dr_generalist": G_dr}
+            "baselines": baselines, "dr_generalist": G_dr, "hybrid": G_hybrid}
 
 
 def evaluate_populations(exp: Experiment, state, split: str = "train", episodes: int | None = None,
@@ -130,15 +136,16 @@ def evaluate_populations(exp: Experiment, state, split: str = "train", episodes:
     """The report's evaluation part for `split` (`population_returns`, then `report_from_returns`)."""
     G = population_returns(exp, state, split, episodes, seed, program)
     return report_from_returns(exp, split, G["generalist"], G["specialists"], G["optimal"], G["oracle_J"],
-                               G["baselines"], G["dr_generalist"])
+                               G["baselines"], G["dr_generalist"], G["hybrid"])
 
 
 def report_from_returns(exp: Experiment, split: str, G_gen, G_spec, G_opt=None, J_opt=None,
-                        baselines: dict | None = None, G_dr=None) -> dict:
+                        baselines: dict | None = None, G_dr=None, G_hybrid=None) -> dict:
     """The report's evaluation part for `split` from the evaluation returns `[N, E]` of both
     populations (and, on linear families, the Riccati policy's `G_opt` on the same episodes with
     the exact `J_opt [N]`, and the classical `baselines`: name -> `[N]`; the domain-randomization
-    generalist's `G_dr`, with `context_gain`: what the generalist's context is worth beyond it)."""
+    generalist's `G_dr`, with `context_gain`: what the generalist's context is worth beyond it;
+    the hybrid's `G_hybrid`)."""
     family = split_family(exp, split)
     env = exp.spec.env
     oracle, J_opt = ev.oracle_values(exp.spec, family, J_opt)
@@ -174,6 +181,13 @@ def report_from_returns(exp: Experiment, split: str, G_gen, G_spec, G_opt=None, 
         J_dr, se_dr = est(G_dr)
         report["populations"]["dr_generalist"] = ev.summarize(J_dr, se_dr, w, J_opt, labels)
         report["context_gain"] = ev.paired_gain(np.asarray(G_gen, np.float64) - np.asarray(G_dr, np.float64), w)
+    if G_hybrid is not None:
+        J_h, se_h = est(G_hybrid)
+        report["populations"]["hybrid"] = ev.summarize(J_h, se_h, w, J_opt, labels)
+    if exp.spec.instructions is not None and exp.cfg.policy.context == "instruction":
+        texts = exp.spec.instructions.train if split == "train" else exp.spec.instructions.heldout
+        for row, text in zip(report["tasks"], texts):
+            row["instruction"] = text
     if exp.spec.obs_layout is not None:
         report["obs_layout"] = [{"key": k, "shape": list(shape)} for k, shape in exp.spec.obs_layout]
     return report
@@ -188,8 +202,15 @@ def stated_budget(exp: Experiment) -> dict:
     if cfg.populations.dr_generalist:  # as many episodes as the generalist, outside the matched pair
         budget["env_steps_dr_generalist"] = budget["env_steps_generalist"]
         budget["env_steps_total"] += budget["env_steps_dr_generalist"]
+    hybrid = hybrid_updates(cfg)
+    if hybrid:  # the specialists' episodes per update, for the heads' own updates
+        budget["updates_hybrid"] = hybrid
+        budget["env_steps_hybrid"] = hybrid * cfg.budget.n_tasks * cfg.budget.specialist_episodes * steps
+        budget["env_steps_total"] += budget["env_steps_hybrid"]
     if cfg.trainer_name == "bc":
         budget = {"mode": "demonstrations", "updates": cfg.trainer.updates, "env_steps_total": 0}
+        if hybrid:
+            budget["updates_hybrid"] = hybrid
     if exp.demos_meta is not None:
         budget["demos_per_task"] = exp.demos_meta["demos_per_task"]
         budget["demo_records"] = int(np.sum(np.asarray(exp.train_family.data.mask)))

@@ -28,7 +28,7 @@ from gensp_jax import sweep_vmap as sv
 from gensp_jax.errors import ConfigError, NonFiniteState
 from gensp_jax.experiment.build import Experiment, build_trainers, program_cache
 from gensp_jax.experiment.checkpoint import Checkpointer
-from gensp_jax.experiment.config import ExperimentConfig
+from gensp_jax.experiment.config import ExperimentConfig, hybrid_updates, main_updates, total_updates
 from gensp_jax.experiment.evaluation import evaluate_points, evaluation_program, stated_budget, write_report
 from gensp_jax.experiment.loggers import run_loggers
 from gensp_jax.experiment.provenance import provenance as provenance_of
@@ -138,6 +138,19 @@ class RowContext:
     env_steps_per_update: int
     oracle_J: np.ndarray | None
     weights: np.ndarray
+    main_updates: int | None = None   # updates of the first phase; None: no hybrid's phase after it
+    hybrid_steps_per_update: int = 0  # the hybrid's env steps per update of the second phase
+
+    def in_hybrid_phase(self, step: int) -> bool:
+        """Whether the chunk ending at update `step` trained the hybrid's heads (chunks never span
+        the two phases)."""
+        return self.main_updates is not None and step > self.main_updates
+
+    def env_steps(self, step: int) -> int:
+        """Env steps of every population after `step` updates (both phases)."""
+        if not self.in_hybrid_phase(step):
+            return step * self.env_steps_per_update
+        return self.main_updates * self.env_steps_per_update + (step - self.main_updates) * self.hybrid_steps_per_update
 
 
 def row_context(exp: Experiment) -> RowContext:
@@ -145,9 +158,12 @@ def row_context(exp: Experiment) -> RowContext:
     kind, J = ev.oracle_values(spec, family, oracle_returns(spec, family) if ev.oracle_kind(spec) == "lqr" else None)
     budget = stated_budget(exp)
     weights = np.asarray(family.weights, np.float64)
-    return RowContext(env_steps_per_update=budget["env_steps_total"] // exp.cfg.trainer.updates,
+    hybrid = hybrid_updates(exp.cfg)
+    first_phase = budget["env_steps_total"] - budget.get("env_steps_hybrid", 0)
+    return RowContext(env_steps_per_update=first_phase // main_updates(exp.cfg),
                       oracle_J=None if J is None else np.asarray(jax.device_get(J), np.float64),
-                      weights=weights / weights.sum())
+                      weights=weights / weights.sum(), main_updates=main_updates(exp.cfg) if hybrid else None,
+                      hybrid_steps_per_update=budget.get("env_steps_hybrid", 0) // hybrid if hybrid else 0)
 
 
 def _population_row(name: str, m: dict, ctx: RowContext, per_task) -> dict:
@@ -178,22 +194,32 @@ def chunk_metrics(step: int, metrics, ctx: RowContext, wall_s: float, chunk_s: f
     `step` (updates done), `env_steps` (all populations'), `wall_s` (training seconds since the
     run started, over resumes), `updates_per_s` (this chunk's), then per population
     (`_population_row`): the generalist's per-task returns from its batch, each specialist's
-    its own, the DR generalist's mean only (it plays drawn tasks)."""
-    gen, spec = metrics["generalist"], metrics["specialists"]
-    row = {"step": step, "env_steps": step * ctx.env_steps_per_update, "wall_s": wall_s,
+    its own, the DR generalist's mean only (it plays drawn tasks). A chunk of the hybrid's phase
+    (after `ctx.main_updates`) has the hybrid's heads' rows only, like the specialists'."""
+    row = {"step": step, "env_steps": ctx.env_steps(step), "wall_s": wall_s,
            "updates_per_s": chunk_updates / max(chunk_s, 1e-9)}
+    if ctx.in_hybrid_phase(step):
+        return {**row, **_per_task_rows("hybrid", metrics["hybrid"], ctx)}
+    gen, spec = metrics["generalist"], metrics["specialists"]
     gen_tasks = _returns_mean(gen["task_return"], axis=0) if "task_return" in gen else None
     row.update(_population_row("generalist", gen, ctx, gen_tasks))
     row["generalist/nonfinite"] = int(np.sum(gen["nonfinite"]))
-    spec_tasks = _returns_mean(spec["mean_return"], axis=0) if "mean_return" in spec else None
-    row.update(_population_row("specialists", spec, ctx, spec_tasks))
-    nonfinite = np.sum(spec["nonfinite"], axis=0)
-    row["specialists/nonfinite"] = int(np.sum(nonfinite))
-    row.update({f"specialists/task_{i}/nonfinite": int(x) for i, x in enumerate(nonfinite)})
+    row.update(_per_task_rows("specialists", spec, ctx))
     dr = metrics.get("dr_generalist")
     if dr is not None:
         row.update(_population_row("dr_generalist", dr, ctx, None))
         row["dr_generalist/nonfinite"] = int(np.sum(dr["nonfinite"]))
+    return row
+
+
+def _per_task_rows(name: str, m: dict, ctx: RowContext) -> dict:
+    """The rows of a population of per-task members (the specialists, the hybrid's heads), each
+    playing its own task: their returns per task, and their non-finite steps."""
+    per_task = _returns_mean(m["mean_return"], axis=0) if "mean_return" in m else None
+    row = _population_row(name, m, ctx, per_task)
+    nonfinite = np.sum(m["nonfinite"], axis=0)
+    row[f"{name}/nonfinite"] = int(np.sum(nonfinite))
+    row.update({f"{name}/task_{i}/nonfinite": int(x) for i, x in enumerate(nonfinite)})
     return row
 
 
@@ -219,7 +245,8 @@ def check_finite_chunk(per_point: list, names: list, step: int, ckpt) -> None:
         flags = m["finite"]
         where = ([] if flags["generalist"] else ["generalist"]) + [
             f"specialist {i}" for i in np.flatnonzero(~np.asarray(flags["specialists"], bool))] + (
-            [] if flags.get("dr_generalist", True) else ["dr_generalist"])
+            [] if flags.get("dr_generalist", True) else ["dr_generalist"]) + [
+            f"hybrid head {i}" for i in np.flatnonzero(~np.asarray(flags.get("hybrid", True), bool).reshape(-1))]
         bad += [w if name is None else f"{name}: {w}" for w in where]
     if bad:
         last = ckpt.latest_step()
@@ -280,7 +307,7 @@ def group_program(group: Group, exps: list) -> Program:
     values = sv.stack([sv.SweepValues.of(e.cfg.trainer) for e in exps])
     keys = np.stack([np.asarray(jax.random.PRNGKey(e.cfg.seed)) for e in exps])
     if flat:
-        init, update = make_flat_bc(cfg.trainer, rep.spec.env, cfg.policy, group.n_max)
+        init, update = make_flat_bc(cfg.trainer, rep.spec.env, cfg.policy.bind(rep.spec), group.n_max)
     else:
         def population(trainer_cfg):
             return make_population(*build_trainers(dataclasses.replace(cfg, trainer=trainer_cfg), rep.spec))
@@ -372,13 +399,13 @@ def train_points(group: Group, exps: list, *, stop: StopRequested, log=print, pl
                                                                log, label, loggers, wall_s)
             finally:
                 ckpt.close()
-            steps = sum(stated_budget(e)["env_steps_total"] // e.cfg.trainer.updates for e in exps) * (step - done)
+            steps = sum(row_context(e).env_steps(step) - row_context(e).env_steps(done) for e in exps)
             timing = {"train_s": train_s, "compile_s": compile_s, "env_steps_per_s": steps / max(train_s, 1e-9),
                       "n_train_compiles": 1 + n_compiles, "program_cache": program.status(chunk),
                       "points_in_program": len(points)}
             interrupted = lambda: [{"status": "interrupted", "signal": stop.signum, "step": step,
                                     "timing": timing}] * len(points)
-            if stop.signum is not None and step < cfg.trainer.updates:
+            if stop.signum is not None and step < total_updates(cfg):
                 log(f"\nsignal {stop.signum}: checkpointed update {step} in {where}; run the same command to resume")
                 return interrupted()
             t_eval = time.perf_counter()
@@ -405,7 +432,7 @@ def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, c
     points, single = group.points, len(group.points) == 1
     cfg, k = exps[0].cfg, exps[0].cfg.run.chunk_updates
     primary = sharding.is_primary()
-    n_chunks, done = cfg.trainer.updates // k, step // k
+    n_chunks, done = total_updates(cfg) // k, step // k
     names = [None] if single else [p.name for p in points]
     contexts = [row_context(e) for e in exps]
     t0 = t_chunk = time.perf_counter()
@@ -426,10 +453,9 @@ def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, c
                 for logger, row in zip(loggers, rows):
                     logger.log(row)
             bar.update(1)
-            shown = "mean_return" if "generalist/mean_return" in rows[0] else "loss"
-            bar.set_postfix(gen=f"{rows[0]['generalist/' + shown]:.4f}", spec=f"{rows[0]['specialists/' + shown]:.4f}")
+            bar.set_postfix(progress_postfix(rows[0]))
             if label is not None:
-                log(f"  {label}: update {step}/{cfg.trainer.updates}")
+                log(f"  {label}: update {step}/{total_updates(cfg)}")
             last = c + 1 == n_chunks
             if stop.signum is not None or last or (c + 1) % cfg.run.checkpoint_every_chunks == 0:
                 ckpt.save(step, state, program.checkpoint_config)
@@ -438,6 +464,18 @@ def _loop(group: Group, exps: list, state, step: int, chunk, program: Program, c
         jax.block_until_ready(state)
     bar.close()
     return state, step, done * k, time.perf_counter() - t0, n_compiles[0]
+
+
+def progress_postfix(row: dict) -> dict:
+    """The progress bar's numbers of a metrics row: each population's mean training return (its
+    loss where it reports none), e.g. `{"gen": "-1.2345", "spec": "-1.1000"}`."""
+    out = {}
+    for name, short in (("generalist", "gen"), ("specialists", "spec"), ("hybrid", "hybrid")):
+        for key in ("mean_return", "loss"):
+            if f"{name}/{key}" in row:
+                out[short] = f"{row[f'{name}/{key}']:.4f}"
+                break
+    return out
 
 
 def _write_point(point: Point, exp: Experiment, state, step: int, reports: dict, timing: dict, single: bool,

@@ -80,7 +80,9 @@ def check_fits(field: str, need: int, what: str, available: int | None = None) -
 
 
 def policy_widths(policy) -> tuple[int, ...]:
-    return tuple(policy.encoder) + tuple(policy.head_hidden) + tuple(policy.context_hidden) + (policy.context_dim,)
+    """Activation widths per sample (a cnn's conv maps counted as one value per channel: a lower bound)."""
+    encoder = tuple(policy.cnn_channels) + tuple(policy.cnn_dense) if policy.encoder == "cnn" else tuple(policy.encoder)
+    return encoder + tuple(policy.head_hidden) + tuple(policy.context_hidden) + (policy.context_dim,)
 
 
 def check_training(cfg, spec, lane_steps: int, keeps_dynamics: bool, available: int | None = None) -> None:
@@ -94,10 +96,10 @@ def check_training(cfg, spec, lane_steps: int, keeps_dynamics: bool, available: 
 
 
 def check_evaluation(field: str, spec, family, episodes: int, linear: bool, policy, available: int | None = None,
-                     dr_generalist: bool = False):
+                     dr_generalist: bool = False, hybrid: bool = False):
     """Refuse an evaluation of `episodes` per task of `family` that cannot fit."""
-    # generalist, specialists (and the Riccati policy, the domain-randomization generalist)
-    policies = 2 + int(linear) + int(dr_generalist)
+    # generalist, specialists (and the Riccati policy, the domain-randomization generalist, the hybrid)
+    policies = 2 + int(linear) + int(dr_generalist) + int(hybrid)
     need = eval_lower_bound(family.n_tasks, episodes, policies, lane_state_bytes(spec.env, family),
                             step_bytes(spec.env, policy_widths(policy)))
     check_fits(field, need, f"evaluating {episodes} episodes x {family.n_tasks} tasks x {policies} policies",

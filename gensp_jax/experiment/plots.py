@@ -29,9 +29,10 @@ import warnings
 
 import numpy as np
 
-POPS = ("generalist", "specialists", "dr_generalist")
-COLORS = {"generalist": "C0", "specialists": "C3", "dr_generalist": "C2"}
-LABELS = {"generalist": "generalist", "specialists": "specialists", "dr_generalist": "DR generalist (no context)"}
+POPS = ("generalist", "specialists", "dr_generalist", "hybrid")
+COLORS = {"generalist": "C0", "specialists": "C3", "dr_generalist": "C2", "hybrid": "C4"}
+LABELS = {"generalist": "generalist", "specialists": "specialists", "dr_generalist": "DR generalist (no context)",
+          "hybrid": "hybrid (frozen generalist encoder + per-task heads)"}
 EXACT = ("lqr", "exact")  # oracles with exact J*; `best_specialist` is the trained specialists
 
 
@@ -259,7 +260,7 @@ def _task_ticks(ax, report: dict, n: int, group_names: bool = True) -> None:
     """Task indices on the x axis (with the one descriptor that varies, where there is one and
     few tasks); embodiment groups separated (and named over the axes)."""
     tasks = report.get("tasks") or []
-    names = [k for k in (tasks[0] if tasks else {}) if k not in ("task", "nearest_train_task")]
+    names = [k for k in (tasks[0] if tasks else {}) if k not in ("task", "nearest_train_task", "instruction")]
     varying = [k for k in names if len({round(t[k], 9) for t in tasks}) > 1]
     if n <= 16:
         labels = [str(i) for i in range(n)]

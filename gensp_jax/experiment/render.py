@@ -100,9 +100,11 @@ def population_actor(exp: Experiment, state, population: str, family: TaskFamily
     `family.task_ids[i]`'s (the nearest training task's on held-out tasks)."""
     if population == "generalist":
         return Actor(ev.trainer_policy_fn(exp.generalist.act), policy_state(state.generalist), False, family)
-    if population == "specialists":
-        specialists, seen = ev.specialists_on(family, policy_state(state.specialists))
-        return Actor(ev.trainer_policy_fn(exp.specialist.act), specialists, True, seen)
+    if population in ("specialists", "hybrid"):  # task i's specialist / hybrid head
+        trainer, states = (exp.specialist, state.specialists) if population == "specialists" else (exp.hybrid,
+                                                                                                    state.hybrid)
+        specialists, seen = ev.specialists_on(family, policy_state(states))
+        return Actor(ev.trainer_policy_fn(trainer.act), specialists, True, seen)
     return Actor(ev.trainer_policy_fn(exp.dr_generalist.act), policy_state(state.dr_generalist), False, family)
 
 
@@ -226,8 +228,7 @@ def physics_view(env: Env) -> PhysicsView | None:
     if isinstance(env, PaddedEnv):
         return physics_view(env.inner)
     if isinstance(env, MJXEnv):
-        markers = (lambda task: jnp.concatenate([task.target, jnp.zeros(1)])[None]) if isinstance(env, ReacherEnv) \
-            else None
+        markers = env.markers if isinstance(env, ReacherEnv) and env.target_in_task else None
         zeros = lambda n: jnp.zeros((0, n), jnp.float32)
         pose = lambda s: Pose(s.qpos, s.qvel, zeros(3), zeros(4))
         return PhysicsView(env.mj_model, env.model, env.model_for, pose, env.dt, markers)
@@ -901,9 +902,10 @@ def check_tasks(tasks: tuple[int, ...] | None, family: TaskFamily, split: str) -
 
 
 def check_populations(exp: Experiment, populations: tuple[str, ...]) -> None:
-    if "dr_generalist" in populations and exp.dr_generalist is None:
-        raise ConfigError("--population", f"{exp.cfg.run_dir} trained no dr_generalist (populations.dr_generalist "
-                          "was false); allowed: generalist, specialists")
+    for name, member in (("dr_generalist", exp.dr_generalist), ("hybrid", exp.hybrid)):
+        if name in populations and member is None:
+            raise ConfigError("--population", f"{exp.cfg.run_dir} trained no {name} (populations.{name} was false); "
+                              "allowed: generalist, specialists")
 
 
 def checked(exp: Experiment, populations, tasks, split: str) -> tuple[tuple[str, ...], tuple[int, ...]]:

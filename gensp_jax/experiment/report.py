@@ -4,13 +4,15 @@ from __future__ import annotations
 
 
 def format_table(report: dict) -> str:
-    """Per task: descriptor, generalist J, specialists J (and the DR generalist's), oracle J*; then mean / worst / q10 /
+    """Per task: descriptor, generalist J, specialists J (and the DR generalist's, the hybrid's), oracle J*; then
+    mean / worst / q10 /
     regret rows, the problem-1 decomposition, each embodiment's means (several embodiments) and
     the classical baselines."""
-    pops = [p for p in ("generalist", "specialists", "dr_generalist") if p in report["populations"]]
-    titles = {"generalist": "generalist", "specialists": "specialists", "dr_generalist": "DR generalist"}
+    pops = [p for p in ("generalist", "specialists", "dr_generalist", "hybrid") if p in report["populations"]]
+    titles = {"generalist": "generalist", "specialists": "specialists", "dr_generalist": "DR generalist",
+              "hybrid": "hybrid"}
     oracle = {"lqr": "J* (LQR)", "exact": "J* (exact)"}.get(report["oracle"], "J* (best spec.)")
-    names = [k for k in report["tasks"][0] if k not in ("task", "nearest_train_task")]
+    names = [k for k in report["tasks"][0] if k not in ("task", "nearest_train_task", "instruction")]
     head = ["task"] + names + [c for p in pops for c in (titles[p], "+-")] + [oracle]
     rows = []
     for i, t in enumerate(report["tasks"]):
@@ -40,6 +42,9 @@ def format_table(report: dict) -> str:
         c = report["context_gain"]
         out.append(f"context gain (generalist - DR generalist, paired): {c['mean']:+.5f} +- {c['mean_stderr']:.1e}; "
                    f"better on tasks {c['tasks_better'] or 'none'}, worse on {c['tasks_worse'] or 'none'} (> 2 s.e.)")
+    for t in report["tasks"]:
+        if "instruction" in t:
+            out.append(f"task {t['task']}: \"{t['instruction']}\"")
     for e in report.get("embodiments", []):
         out.append(f"embodiment {e['embodiment']:<10} tasks {e['tasks'][0]}-{e['tasks'][-1]}: generalist "
                    f"{e['generalist_mean']:.5f}  specialists {e['specialists_mean']:.5f}  generalist vs "

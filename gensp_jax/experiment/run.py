@@ -65,7 +65,8 @@ def evaluate_run(run_dir: str, split: str = "train", episodes: int | None = None
     exp, config = load_experiment(run_dir)
     episodes = exp.cfg.eval.episodes if episodes is None else episodes
     memory.check_evaluation("--episodes", exp.spec, split_family(exp, split), episodes, is_linear(exp.spec),
-                            exp.cfg.policy, dr_generalist=exp.cfg.populations.dr_generalist)
+                            exp.cfg.policy, dr_generalist=exp.cfg.populations.dr_generalist,
+                            hybrid=exp.cfg.populations.hybrid)
     with RunLock(run_dir):
         state, step = restore_state(exp, config)
         report = evaluate_populations(exp, state, split, episodes)

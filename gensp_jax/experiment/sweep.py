@@ -200,9 +200,9 @@ def plan(points: Sequence[Point], path: str = "auto") -> list[Group]:
     for key, members in by_static.items():
         static = json.loads(key)
         if any(p.cfg.mesh.devices != 1 or p.cfg.mesh.distributed or p.cfg.populations.dr_generalist
-               for p in members):
+               or p.cfg.populations.hybrid for p in members):
             # a run sharded over devices is a program of its own; so is one with a
-            # domain-randomization generalist (the vmapped group program trains the two)
+            # domain-randomization generalist or a hybrid (the vmapped group program trains the two)
             runs = [[p] for p in members]
         elif static["path"] == "flat_bc":
             runs = _split_by_records(members, traced)

@@ -63,6 +63,7 @@ def _actor_params(policy: PolicyConfig, family: str, family_json: str, n_tasks: 
     """(d_generalist, d_specialist): actor parameter counts (plus BC/PPO's log-std vector) of a
     validated point config's policy on its family."""
     spec = family_builder(family, allow_targets=True)(**json.loads(family_json))  # its config was validated
+    policy = policy.bind(spec)
     env = spec.env
     out = env.n_actions or env.act_dim
     extra = env.act_dim if trainer in ("bc", "ppo", "bc_rl") and not env.n_actions else 0
@@ -114,7 +115,7 @@ def load_point(run_dir: str, trusted: frozenset = frozenset()) -> dict | None:
 
 def heldout_rows(held: dict, train: dict) -> list[dict]:
     """Per held-out task: descriptor values, region, J and regret of both populations."""
-    names = [k for k in train["tasks"][0] if k not in ("task", "nearest_train_task")]
+    names = [k for k in train["tasks"][0] if k not in ("task", "nearest_train_task", "instruction")]
     lo = {k: min(t[k] for t in train["tasks"]) for k in names}
     hi = {k: max(t[k] for t in train["tasks"]) for k in names}
     rows = []

@@ -11,10 +11,12 @@ from gensp_jax.tasks.mjx import cartpole, pendulum, reacher, reacher_multi
 from gensp_jax.tasks.mjx.brax_adapter import hopper, inverted_pendulum
 from gensp_jax.tasks.mjx.mjcf import mjcf
 from gensp_jax.tasks.mjx.playground import playground
+from gensp_jax.tasks.mjx.reacher_depth import reacher_depth
 from gensp_jax.tasks import registry
 
 FAMILIES = {"scalar_linear": scalar_linear, "joint2": joint2, "bandit": bandit,
             "pendulum": pendulum, "cartpole": cartpole, "reacher": reacher, "reacher_multi": reacher_multi,
+            "reacher_depth": reacher_depth,
             "hopper": hopper, "inverted_pendulum": inverted_pendulum, "mjcf": mjcf, "playground": playground}
 # What a domain-randomization generalist trains on (`family.train_distribution`, a key of every
 # family): `uniform` over the box the training tasks span (families with `sample_task`), or
@@ -41,7 +43,7 @@ TASK_LISTS = ("a_values", "heldout_a", "heldout_index", "tasks", "heldout_tasks"
 __all__ = [
     "Env", "TaskFamily", "FamilySpec", "LinearGaussianEnv", "LinearParams", "FAMILIES",
     "scalar_linear", "joint2", "bandit", "BanditEnv", "BanditParams", "nearest_task",
-    "normalize_descriptor", "pendulum", "cartpole", "reacher", "reacher_multi",
+    "normalize_descriptor", "pendulum", "cartpole", "reacher", "reacher_multi", "reacher_depth",
     "hopper", "inverted_pendulum", "mjcf", "playground", "family_builder", "TRAIN_DISTRIBUTIONS",
     "PARAMETER_RANGES", "TASK_LISTS",
 ]

@@ -71,7 +71,10 @@ class FamilySpec:
     train: TaskFamily
     heldout: TaskFamily
     sample_task: Callable[[jax.Array], Any] | None = None
-    obs_layout: tuple | None = None  # flattened dict observations: ((key, shape), ...) in order
+    # The observation's parts in order, ((name, shape), ...): flattened dict observations, and
+    # images (a shape (H, W, C), row-major) that a `policy.encoder=cnn` reads; None: one vector.
+    obs_layout: tuple | None = None
+    instructions: Any = None  # a `tasks.instructions.InstructionSet` (policy.context=instruction), or None
 
 
 def scalar_params(a, b, lam, noise_std, x0_std) -> LinearParams:

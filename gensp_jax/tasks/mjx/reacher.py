@@ -91,6 +91,13 @@ class ReacherEnv(MJXEnv):
         d = fingertip(state.qpos, task.lengths[: self.n_links]) - task.target
         return jnp.concatenate([jnp.cos(state.qpos), jnp.sin(state.qpos), state.qvel, d])
 
+    # The target is task data outside the model: a renderer draws it as a marker.
+    target_in_task = True
+
+    def markers(self, task: ReacherParams) -> jax.Array:
+        """`[1, 3]` world points a renderer draws for the task: its target."""
+        return jnp.concatenate([task.target, jnp.zeros(1)])[None]
+
 
 def reacher_env(n_links: int, horizon: int, gamma: float, frame_skip: int) -> ReacherEnv:
     if n_links not in (2, 3):
