@@ -21,7 +21,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from gensp_jax.deploy.task_policy import TaskPolicy, hybrid_trained
+from gensp_jax.deploy.task_policy import TaskPolicy
+from gensp_jax.population import hybrid_trained
 from gensp_jax.errors import ConfigError
 from gensp_jax.experiment import render, run
 from gensp_jax.experiment.build import Experiment, restore_run

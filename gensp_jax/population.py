@@ -356,6 +356,12 @@ def _all_finite(tree) -> jax.Array:
     return jnp.all(jnp.stack(flags)) if flags else jnp.ones((), bool)
 
 
+def hybrid_trained(state: PopulationState) -> bool:
+    """Whether `state` holds a hybrid whose heads have trained (their phase starts after the
+    first phase's updates: a checkpoint before it holds untrained heads)."""
+    return state.hybrid is not None and bool(np.any(np.asarray(state.hybrid.step) > 0))
+
+
 def member_finite(state: PopulationState) -> dict:
     """`{"generalist": [] bool, "specialists": [N] bool}` (and `"dr_generalist": [] bool`,
     `"hybrid": [N] bool`): whose train state (less the carried rollout's env states, which may

@@ -262,6 +262,14 @@ def test_cli_refuses_bad_flags_and_out_before_loading(case, finished_run, tmp_pa
     assert tree(finished_run) == before_run and tree(tmp_path) == before_tmp
 
 
+def test_cli_refuses_a_population_the_run_did_not_train(finished_run, tmp_path):
+    """--policy hybrid of a run without one: one line naming --policy, exit 2, nothing written."""
+    before = tree(finished_run)
+    rc, out, err = gensp_export(finished_run, "--policy", "hybrid", "--out", tmp_path / "x")
+    assert_refused(rc, out, err, "--policy", "trained none", "populations.hybrid")
+    assert tree(finished_run) == before and not os.path.exists(tmp_path / "x")
+
+
 def test_cli_refuses_an_unwritable_out(finished_run, tmp_path):
     """A directory the process cannot create files in (probed: root passes permission bits, so
     this uses sysfs, where even root cannot create files), or create a directory in."""

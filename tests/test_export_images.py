@@ -194,4 +194,5 @@ def test_cnn_policy_exports_with_the_image_as_its_own_input(cnn_policy, tmp_path
 def test_instruction_policy_exports_with_token_ids(instruction_policy, tmp_path):
     meta = check_exports(instruction_policy, tmp_path)
     assert meta["normalization"]["obs"]["generalist"]["std"]  # PPO's normalizer over the pixels too
+    assert meta["normalization"]["descriptor"] is None  # token ids are not standardized
     files_agree(instruction_policy, tmp_path, meta)

@@ -88,6 +88,22 @@ def test_an_untrained_hybrid_is_no_population(phases, tmp_path):
     assert population_returns(exp, second, episodes=8)["hybrid"].shape == (3, 8)
 
 
+def test_an_untrained_hybrid_is_refused_for_deployment_and_videos(phases):
+    from gensp_jax.deploy.task_policy import TaskPolicy
+    from gensp_jax.experiment.render import check_trained
+
+    exp, (init, first, second), _ = phases
+    with pytest.raises(ConfigError, match="has not trained yet") as e:
+        TaskPolicy.from_experiment(exp, first, "hybrid")
+    assert e.value.field == "kind"
+    with pytest.raises(ConfigError, match="before its hybrid's heads trained") as e:
+        check_trained(exp, first, ("generalist", "hybrid"))
+    assert e.value.field == "--population"
+    check_trained(exp, first, ("generalist", "specialists"))
+    check_trained(exp, second, ("hybrid",))
+    assert TaskPolicy.from_experiment(exp, second, "hybrid").kind == "hybrid_heads"
+
+
 def test_second_phase_trains_only_the_heads_on_the_frozen_generalist_encoder(phases):
     exp, (init, first, second), _ = phases
     assert equal(second.generalist, first.generalist) and equal(second.specialists, first.specialists)
@@ -140,6 +156,7 @@ def test_a_hybrid_run_reports_a_third_population_its_data_and_phase_rows(tmp_pat
     assert rows[1]["env_steps"] == b["env_steps_total"]
     assert report["timing"]["n_train_compiles"] == 1
     assert result.hybrid is not None and result.hybrid.kind == "hybrid_heads"
+    assert "kind='hybrid_heads'" in repr(result.hybrid) and len(repr(result.hybrid)) < 300  # facts, no arrays
     obs = jnp.full((result.experiment.spec.env.obs_dim,), 0.3)
     assert result.hybrid.act(obs, 1).shape == (result.experiment.spec.env.act_dim,)
     # A deployment plan that gives tasks 1 and 2 their hybrid heads loads as that routing.

@@ -58,6 +58,9 @@ def test_unknown_word_is_an_error_naming_it():
         tokenize("reach <pad>", vocab, length)
     with pytest.raises(ValueError, match="at most"):
         tokenize(" ".join(["the"] * (length + 1)), vocab, length)
+    for empty in ("", " ", ".", ",,,"):  # all padding: nothing the encoder could read
+        with pytest.raises(ValueError, match="has no words"):
+            tokenize(empty, vocab, length)
 
 
 def test_instruction_set_templates_paraphrases_and_new_combinations():

@@ -303,17 +303,20 @@ def _cell(x: dict) -> str:
 
 def format_table(report: dict, plans: dict | None = None) -> str:
     """Per population, a block: tasks x entries, J with its interval (and J*), then the mean /
-    worst / q10 rows; then the paired differences of the mean, and each run's deployment plan."""
+    worst / q10 rows (the hybrid's block where some entry trained one, "-" for the others); then
+    the paired differences of the mean, and each run's deployment plan."""
     b = report["bootstrap"]
     out = [f"{report['family']} ({report['split']}, N={report['n_tasks']}, {report['episodes_per_task']} episodes "
            f"per task, {b['confidence']:.0%} intervals from {b['replicates']} bootstrap replicates): "
            f"{report['estimator']}"]
     entries, n, oracle = list(report["entries"]), report["n_tasks"], report["oracle_J"]
-    for pop in POPULATIONS:
+    hybrid = any("hybrid" in report["entries"][e] for e in entries)
+    for pop in POPULATIONS + (("hybrid",) if hybrid else ()):
+        cell = lambda e, pick: _cell(pick(report["entries"][e][pop])) if pop in report["entries"][e] else "-"
         head = [pop] + entries + (["J*"] if oracle else [])
-        rows = [[str(i)] + [_cell(report["entries"][e][pop]["per_task"][i]) for e in entries]
+        rows = [[str(i)] + [cell(e, lambda x: x["per_task"][i]) for e in entries]
                 + ([f"{oracle[i]:.5f}"] if oracle else []) for i in range(n)]
-        rows += [[name] + [_cell(report["entries"][e][pop][name]) for e in entries] + ([""] if oracle else [])
+        rows += [[name] + [cell(e, lambda x: x[name]) for e in entries] + ([""] if oracle else [])
                  for name in STATISTICS]
         widths = [max(len(r[c]) for r in rows + [head]) for c in range(len(head))]
         line = lambda r: "  ".join(x.rjust(w) for x, w in zip(r, widths))

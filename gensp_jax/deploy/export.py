@@ -428,13 +428,16 @@ def _export(args, formats, out: str) -> tuple[str, dict]:
     platforms = check_flags(args.tolerance, args.opset, args.platforms, formats)
     kind = _expected_kind(args.run_dir, args.policy)
     check_out(out, artifact_names(kind, formats) if kind else [], args.force)
-    policy = TaskPolicy.load(args.run_dir, args.policy)
+    try:
+        policy = TaskPolicy.load(args.run_dir, args.policy)
+    except ConfigError as e:  # a population this run has not (yet) trained
+        raise (ConfigError("--policy", e.message) if e.field == "kind" else e) from None
     return policy.kind, export_policy(policy, out, formats, args.opset, platforms, args.tolerance, force=args.force,
                                       source={"run_dir": os.path.abspath(args.run_dir), "policy": args.policy})
 
 
 def main(argv: list[str] | None = None) -> None:
-    """`gensp-export RUN_DIR [--format onnx|stablehlo|all] [--policy deployed|generalist|specialists]
+    """`gensp-export RUN_DIR [--format onnx|stablehlo|all] [--policy deployed|generalist|specialists|hybrid]
     [--out DIR] [--force] [--opset N] [--platforms cpu,cuda] [--tolerance T]`: write
     DIR/policy_<kind>.{onnx,stablehlo,json} (DIR default RUN_DIR/export).
 

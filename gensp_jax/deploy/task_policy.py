@@ -36,6 +36,7 @@ from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import descriptor_scaling
 from gensp_jax.tasks.instructions import detokenize, tokenize
 from gensp_jax.experiment.build import restore_run
+from gensp_jax.population import hybrid_trained
 from gensp_jax.train.base import policy_state
 
 KINDS = ("generalist", "specialists", "hybrid")
@@ -90,6 +91,14 @@ class TaskPolicy:
     spec_act: Callable = struct.field(pytree_node=False)
     kind: str = struct.field(pytree_node=False)
     layout: Layout = struct.field(pytree_node=False)
+
+    def __repr__(self) -> str:  # the facts, not every parameter array
+        lay = self.layout
+        parts = ", ".join(f"{k} {list(v)}" for k, v in lay.obs_layout) if lay.obs_layout else f"obs [{lay.obs_dim}]"
+        routed = int(np.sum(np.asarray(self.use_specialist)))
+        return (f"TaskPolicy(kind={self.kind!r}, family={lay.family!r}, n_tasks={lay.n_tasks}, inputs: {parts}, "
+                f"actions [{lay.n_actions or lay.act_dim}{' discrete' if lay.n_actions else ''}], "
+                f"{routed} task(s) to the {lay.per_task})")
 
     # ------------------------------------------------------------------ acting
 
@@ -225,22 +234,22 @@ class TaskPolicy:
         task routed to its head."""
         if kind == "dr_generalist":
             if state.dr_generalist is None:
-                raise ValueError("kind: dr_generalist, but this run trained none (populations.dr_generalist)")
+                raise ConfigError("kind", "dr_generalist, but this run trained none (populations.dr_generalist)")
             exp = dataclasses.replace(exp, generalist=exp.dr_generalist)
             state = state.replace(generalist=state.dr_generalist)
             kind = "generalist"
         per_task = "specialist"
         if kind == "hybrid":
             if not hybrid_trained(state):
-                raise ValueError("kind: hybrid, but this run's hybrid has not trained yet (populations.hybrid: its "
-                                 "heads train after trainer.updates)" if state.hybrid is not None else
-                                 "kind: hybrid, but this run trained none (populations.hybrid)")
+                raise ConfigError("kind", "hybrid, but this run's hybrid has not trained yet (populations.hybrid: "
+                                  "its heads train after trainer.updates; finish the run)" if state.hybrid is not None
+                                  else "hybrid, but this run trained none (populations.hybrid)")
             exp = dataclasses.replace(exp, specialists=exp.hybrids)
             state = state.replace(specialists=state.hybrid)
             kind, per_task = "specialists", "hybrid"
         if kind not in KINDS[:2] and use_specialist is None:
-            raise ValueError(f"kind: unknown {kind!r}; allowed: generalist, specialists, dr_generalist, hybrid (or "
-                             "give use_specialist)")
+            raise ConfigError("kind", f"unknown {kind!r}; allowed: generalist, specialists, dr_generalist, hybrid "
+                              "(or give use_specialist)")
         family, env = exp.spec.train, exp.spec.env
         instructions = exp.spec.instructions if exp.cfg.policy.context == "instruction" else None
         if instructions is None:
@@ -320,9 +329,10 @@ class TaskPolicy:
                 "tokenize": "lower case; commas and full stops dropped; split at whitespace; each word's index in "
                             "vocabulary (an unknown word is an error); padded with 0 to length"},
             "normalization": {
-                "descriptor": {"applied": "inside the graph: (descriptor - loc) / scale",
-                               "loc": np.asarray(self.descriptor_loc).tolist(),
-                               "scale": np.asarray(self.descriptor_scale).tolist()},
+                "descriptor": None if lay.vocabulary is not None else {  # token ids go in unscaled
+                    "applied": "inside the graph: (descriptor - loc) / scale",
+                    "loc": np.asarray(self.descriptor_loc).tolist(),
+                    "scale": np.asarray(self.descriptor_scale).tolist()},
                 "obs": {"generalist": obs_normalization(self.generalist),
                         "specialists": obs_normalization(self.specialists)},
             },
@@ -469,12 +479,6 @@ def check_descriptor_scaling(family, loc, scale) -> None:
     if err > 1e-4:
         raise ConfigError("family.descriptor", f"not the standardized raw descriptor (max deviation {err:.3g}); "
                          "TaskPolicy needs the family's normalize_descriptor map")
-
-
-def hybrid_trained(state) -> bool:
-    """Whether a `PopulationState` holds a hybrid whose heads have trained (their phase starts
-    after the generalist's `trainer.updates`: a checkpoint before it holds untrained heads)."""
-    return state.hybrid is not None and int(np.asarray(state.hybrid.step).reshape(-1)[0]) > 0
 
 
 def routing_kind(use_specialist, per_task: str = "specialist") -> str:

@@ -67,33 +67,42 @@ class Experiment:
         return jax.eval_shape(self.trainer.init, jax.random.PRNGKey(self.cfg.seed), self.train_family)
 
 
-def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
-                   layout: sharding.Layout | None = None) -> tuple[Trainer, tuple[Trainer, ...]]:
-    """(generalist, specialists: one specialist's trainer per embodiment) for the configured
-    algorithm and budget; with a `layout`, their lane batches are sharded over its mesh. The
-    policy is bound to the family's facts first (`PolicyConfig.bind`: its observation layout,
-    its vocabulary)."""
+def build_trainer(cfg: ExperimentConfig, spec: FamilySpec, env, specialist: bool,
+                  lanes=sharding.no_sharding) -> Trainer:
+    """One member's trainer for the configured algorithm and budget: the generalist's over
+    `env` (all tasks, with context), or one specialist's (`specialist`: the specialists'
+    episodes, no context) over `env`, one of `spec.env`'s embodiments; `lanes` shards its lane
+    batch. The policy is bound to the family's facts first (`PolicyConfig.bind`: its
+    observation layout, its vocabulary)."""
     policy = cfg.policy.bind(spec)
-    env, n, b, name = spec.env, spec.train.n_tasks, cfg.budget, cfg.trainer_name
-    members = env.members or (env,)  # several embodiments: a specialist env each
-    lanes_gen, lanes_spec = ((layout.generalist_lanes, layout.specialist_lanes) if layout is not None
-                             else (sharding.no_sharding, sharding.no_sharding))
+    n, b, name = spec.train.n_tasks, cfg.budget, cfg.trainer_name
+    episodes = b.specialist_episodes if specialist else b.generalist_episodes
     if name == "diffrollout":
         if env.n_actions:
             raise ConfigError("trainer.name", f"diffrollout backpropagates through the dynamics; {spec.name} "
                               "has discrete actions: use ppo, bc or bc_rl")
-        weight = policy.head_penalty
-        return (make_diffrollout(cfg.trainer, env, policy.build(env.act_dim, n), b.generalist_episodes, weight,
-                                 lanes_gen),
-                tuple(make_diffrollout(cfg.trainer, m, policy.build(m.act_dim, n, specialist=True),
-                                       b.specialist_episodes, weight, lanes_spec) for m in members))
+        return make_diffrollout(cfg.trainer, env, policy.build(env.act_dim, n, specialist=specialist), episodes,
+                                policy.head_penalty, lanes)
     make = {"ppo": ppo.make_ppo, "bc_rl": bc.make_bc_rl}.get(name)
     if make is not None:  # shape constraints the schema cannot see (minibatches vs batch) raise ConfigError
-        return (make(cfg.trainer, env, policy, n, b.generalist_episodes, shard_lanes=lanes_gen),
-                tuple(make(cfg.trainer, m, policy, n, b.specialist_episodes, specialist=True,
-                           shard_lanes=lanes_spec) for m in members))
-    return (bc.make_bc(cfg.trainer, env, policy, n),
-            tuple(bc.make_bc(cfg.trainer, m, policy, n, True) for m in members))
+        return make(cfg.trainer, env, policy, n, episodes, specialist=specialist, shard_lanes=lanes)
+    return bc.make_bc(cfg.trainer, env, policy, n, specialist)
+
+
+def specialist_trainers(cfg: ExperimentConfig, spec: FamilySpec,
+                        layout: sharding.Layout | None = None) -> tuple[Trainer, ...]:
+    """One specialist's trainer per embodiment of `spec.env` (one without several)."""
+    lanes = sharding.no_sharding if layout is None else layout.specialist_lanes
+    return tuple(build_trainer(cfg, spec, m, True, lanes) for m in (spec.env.members or (spec.env,)))
+
+
+def build_trainers(cfg: ExperimentConfig, spec: FamilySpec,
+                   layout: sharding.Layout | None = None) -> tuple[Trainer, tuple[Trainer, ...]]:
+    """(generalist, specialists: one specialist's trainer per embodiment) for the configured
+    algorithm and budget (`build_trainer`); with a `layout`, their lane batches are sharded over
+    its mesh."""
+    lanes = sharding.no_sharding if layout is None else layout.generalist_lanes
+    return build_trainer(cfg, spec, spec.env, False, lanes), specialist_trainers(cfg, spec, layout)
 
 
 def build_dr_generalist(cfg: ExperimentConfig, spec: FamilySpec, layout: sharding.Layout | None = None):
@@ -120,8 +129,9 @@ def build_dr_generalist(cfg: ExperimentConfig, spec: FamilySpec, layout: shardin
     # lane's task index, which under randomization says nothing of the task played).
     head = "concat" if cfg.policy.head == "multihead" else cfg.policy.head
     dr_cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, context="none", head=head))
-    gen, _ = build_trainers(dr_cfg, dataclasses.replace(spec, env=randomized(spec.env, sample)), layout)
-    return gen
+    lanes = sharding.no_sharding if layout is None else layout.generalist_lanes
+    dr_spec = dataclasses.replace(spec, env=randomized(spec.env, sample))
+    return build_trainer(dr_cfg, dr_spec, dr_spec.env, False, lanes)
 
 
 def build_hybrid(cfg: ExperimentConfig, spec: FamilySpec, layout: sharding.Layout | None = None):
@@ -139,7 +149,7 @@ def build_hybrid(cfg: ExperimentConfig, spec: FamilySpec, layout: sharding.Layou
         raise ConfigError("populations.hybrid_updates", f"{trainer.updates} is fewer than "
                           f"trainer.bc_pretrain_updates={trainer.bc_pretrain_updates}")
     heads_cfg = dataclasses.replace(cfg, trainer=trainer, policy=dataclasses.replace(cfg.policy, freeze_encoder=True))
-    return build_trainers(heads_cfg, spec, layout)[1]
+    return specialist_trainers(heads_cfg, spec, layout)
 
 
 # ----------------------------------------------------------------------------- demonstrations

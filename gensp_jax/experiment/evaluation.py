@@ -24,6 +24,7 @@ from gensp_jax.experiment.build import Experiment, program_cache
 from gensp_jax.experiment.config import hybrid_updates, lane_steps
 from gensp_jax.experiment.rundir import write_text
 from gensp_jax.oracles import linear_baselines, oracle_returns
+from gensp_jax.population import hybrid_trained
 from gensp_jax.tasks import FamilySpec, TaskFamily
 from gensp_jax.train.base import policy_state
 
@@ -125,7 +126,7 @@ def population_returns(exp: Experiment, state, split: str = "train", episodes: i
     state = jax.device_put(sharding.fully_addressable(state), jax.devices()[0])
     program = program or evaluation_program(exp, state, split, episodes)
     G_gen, G_spec, G_opt, J_opt, baselines, G_dr, G_hybrid = jax.device_get(program(state, key))
-    if state.hybrid is not None and not np.any(np.asarray(state.hybrid.step) > 0):
+    if state.hybrid is not None and not hybrid_trained(state):
         G_hybrid = None  # a checkpoint of the first phase: the heads have not trained yet
     return {"generalist": G_gen, "specialists": G_spec, "optimal": G_opt, "oracle_J": J_opt,
             "baselines": baselines, "dr_generalist": G_dr, "hybrid": G_hybrid}

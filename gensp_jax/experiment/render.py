@@ -2,7 +2,7 @@
 or as a plot of state and action trajectories against the Riccati-optimal ones (the linear
 families).
 
-    gensp-render RUN_DIR [--population generalist[,specialists,dr_generalist]] [--tasks 0,3]
+    gensp-render RUN_DIR [--population generalist[,specialists,dr_generalist,hybrid]] [--tasks 0,3]
                  [--episodes K] [--split train|heldout] [--out FILE.mp4|.gif|.png]
                  [--width W] [--height H] [--camera auto|NAME] [--seed S]
 
@@ -61,7 +61,7 @@ from gensp_jax.tasks.mjx.base import MJXEnv
 from gensp_jax.tasks.mjx.brax_adapter import BraxTaskEnv
 from gensp_jax.tasks.mjx.mjcf import MJCFEnv
 from gensp_jax.tasks.mjx.reacher import ReacherEnv
-from gensp_jax.population import POPULATIONS
+from gensp_jax.population import POPULATIONS, hybrid_trained
 from gensp_jax.train.base import policy_state
 from gensp_jax.train.rollout import Trajectory, episode_trajectory
 
@@ -765,7 +765,7 @@ def render_frames(exp: Experiment, state, populations: Sequence[str] = ("general
     population (down) and task (across; default `default_tasks`), `episodes` evaluation
     episodes one after another. No file is written; mediapy is not needed."""
     views = check_renderable(exp, "video")
-    populations, tasks = checked(exp, populations, tasks, split)
+    populations, tasks = checked(exp, state, populations, tasks, split)
     playback = play(exp, state, populations, tasks, episodes, split, seed, record=pose_recorder)
     frames = np.stack(list(iter_frames(playback, views, width, height, camera, text)))
     return Video(frames, 1.0 / views[0].dt, playback)
@@ -829,7 +829,7 @@ def render_linear(exp: Experiment, state, populations: Sequence[str] = ("general
     (common random numbers: the same initial states and noise)."""
     check_renderable(exp, "plot")
     family = split_family(exp, split)
-    populations, tasks = checked(exp, populations, tasks, split)
+    populations, tasks = checked(exp, state, populations, tasks, split)
     playback = play(exp, state, populations, tasks, episodes, split, seed)
     key = jax.random.PRNGKey(exp.cfg.eval.seed if seed is None else seed)
     optimal = play_actors(exp.spec.env, family, {"Riccati-optimal": riccati_actor(exp.spec.env, family)}, tasks,
@@ -902,17 +902,27 @@ def check_tasks(tasks: tuple[int, ...] | None, family: TaskFamily, split: str) -
 
 
 def check_populations(exp: Experiment, populations: tuple[str, ...]) -> None:
+    """Refuse a population the run did not train (from its config: before any restore)."""
     for name, member in (("dr_generalist", exp.dr_generalist), ("hybrid", exp.hybrid)):
         if name in populations and member is None:
             raise ConfigError("--population", f"{exp.cfg.run_dir} trained no {name} (populations.{name} was false); "
                               "allowed: generalist, specialists")
 
 
-def checked(exp: Experiment, populations, tasks, split: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
+def check_trained(exp: Experiment, state, populations: tuple[str, ...]) -> None:
+    """Refuse the hybrid of a checkpoint taken before its heads' phase (they would play untrained)."""
+    if "hybrid" in populations and not hybrid_trained(state):
+        raise ConfigError("--population", f"hybrid: {exp.cfg.run_dir} is checkpointed before its hybrid's heads "
+                          "trained (they train after trainer.updates); finish the run")
+
+
+def checked(exp: Experiment, state, populations, tasks, split: str) -> tuple[tuple[str, ...], tuple[int, ...]]:
     """(populations, tasks) as names and indices, checked against the run (`parse_populations`,
-    `parse_tasks`, `check_tasks`, `check_populations`; tasks default to `default_tasks`)."""
+    `parse_tasks`, `check_tasks`, `check_populations`, `check_trained`; tasks default to
+    `default_tasks`)."""
     populations = parse_populations(populations)
     check_populations(exp, populations)
+    check_trained(exp, state, populations)
     return populations, check_tasks(parse_tasks(tasks), split_family(exp, split), split)
 
 
@@ -1001,7 +1011,8 @@ def render_run(run_dir: str, population: str | Sequence[str] = "generalist", tas
     linear family, the trajectory plot) to `out` (default `default_out`); returns its path.
     `compilation_cache`: JAX's persistent compilation cache directory (a rerun skips the XLA
     compile of the rollout), or None. Everything that can refuse is checked before anything is
-    restored, compiled or written."""
+    restored, compiled or written, but for a hybrid not trained yet (checked on the restored
+    state, before any compile or write)."""
     populations = parse_populations(population)
     task_list = parse_tasks(tasks)
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
@@ -1024,6 +1035,7 @@ def render_run(run_dir: str, population: str | Sequence[str] = "generalist", tas
         check_gl()
     enable_compilation_cache(compilation_cache)
     state, _ = restore_state(exp, config)
+    check_trained(exp, state, populations)
     if kind == "plot":
         fig, _, _ = render_linear(exp, state, populations, task_list, episodes, split, seed)
         write_figure(path, fig)

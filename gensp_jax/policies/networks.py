@@ -360,8 +360,10 @@ def _check_image(family: str, layout, obs_dim: int) -> None:
     except ValueError as e:
         raise ConfigError("policy.encoder", f"cnn reads one image; family {family}: {e}") from None
     if image is None:
+        parts = "a flat vector" if layout is None else ", ".join(f"{k} {list(v)}" for k, v in layout)
         raise ConfigError("policy.encoder", f"cnn reads an image observation; family {family}'s observation "
-                          f"has none (layout {layout})")
+                          f"has none ({parts}): give MLP widths (policy.encoder=[64]) or a family with images "
+                          "(reacher_depth)")
     size = sum(math.prod(shape) for _, shape in layout)
     if size != obs_dim:
         raise ConfigError("family", f"{family}: its obs_layout {layout} covers {size} entries, its observation "

@@ -58,10 +58,12 @@ def words(text: str) -> list[str]:
 
 
 def tokenize(text: str, vocabulary: tuple[str, ...], length: int) -> np.ndarray:
-    """`[length]` int32 ids of `text`'s words in `vocabulary`, padded with 0. An unknown word or
-    a sentence longer than `length` raises `ValueError` naming it."""
+    """`[length]` int32 ids of `text`'s words in `vocabulary`, padded with 0. A sentence without
+    words, an unknown word or a sentence longer than `length` raises `ValueError` naming it."""
     index = {w: i for i, w in enumerate(vocabulary)}
     ws = words(text)
+    if not ws:
+        raise ValueError(f"instruction {text!r}: has no words")
     unknown = [w for w in ws if w not in index or w == PAD]
     if unknown:
         raise ValueError(f"instruction {text!r}: unknown word {unknown[0]!r}; the vocabulary is "
