@@ -216,6 +216,19 @@ def test_every_experiment_config_validates(name, tmp_path):
     assert exp_cfg.name == name == config["name"]
 
 
+def test_another_trainers_keys_are_named_with_the_fix(tmp_path):
+    """An experiment written for PPO under trainer=diffrollout: every PPO key named at once, and
+    dropping them as the message says gives a valid config."""
+    with pytest.raises(ConfigError) as e:
+        compose(["experiment=reacher_depth", "trainer=diffrollout"], str(tmp_path / "a"), str(tmp_path / "c"))
+    assert e.value.field == "trainer.minibatches"
+    drop = [w for w in (w.strip("()") for w in e.value.message.split()) if w.startswith("~trainer.")]
+    assert drop == ["~trainer.minibatches", "~trainer.init_log_std", "~trainer.share_encoder"]
+    exp_cfg, _ = compose(["experiment=reacher_depth", "trainer=diffrollout"] + drop,
+                         str(tmp_path / "b"), str(tmp_path / "c"))
+    assert exp_cfg.trainer_name == "diffrollout"
+
+
 @pytest.mark.parametrize("name", cli.config_groups()["policy"])
 def test_every_policy_config_acts(name, tmp_path):
     """Every policy file composes into the PolicyConfig it says, whose generalist and specialist

@@ -346,8 +346,22 @@ def _policy(values: Mapping) -> PolicyConfig:
     return policy
 
 
+def _foreign_trainer_keys(name: str, values: Mapping) -> None:
+    """Refuse, naming them all, keys of another trainer's schema: what an experiment written for
+    that trainer sets when `trainer=` picks another (`experiment=reacher_ppo trainer=diffrollout`)."""
+    own = {f.name for f in dataclasses.fields(TRAINERS[name])}
+    foreign = [k for k in values if k != "name" and k not in own
+               and any(k in {f.name for f in dataclasses.fields(cls)} for cls in TRAINERS.values())]
+    if foreign:
+        drop = " ".join(f"~trainer.{k}" for k in foreign)
+        raise ConfigError(f"trainer.{foreign[0]}", f"{', '.join(foreign)}: not keys of trainer {name} (another "
+                          f"trainer's, set by the experiment's trainer block?): drop them ({drop}) or choose an "
+                          f"experiment for {name}")
+
+
 def _trainer(values: Mapping):
     name = _choice("trainer.name", values.get("name"), tuple(TRAINERS))
+    _foreign_trainer_keys(name, values)
     trainer = _dataclass_from(TRAINERS[name], "trainer", values)  # with each field's declared range
     has = lambda key: hasattr(trainer, key)
     choices = {"lr_schedule": SCHEDULES, "task_sampling": SAMPLINGS, "log_std": LOG_STDS,
