@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 
 from gensp_jax.tasks import FAMILIES
+from timing import time_call  # benchmarks/ is the script's directory
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
@@ -53,20 +52,12 @@ def throughput(links: int, observation: str, size: int, lanes: int, steps: int, 
     idx = jnp.arange(lanes) % family.n_tasks
     tasks = jax.tree.map(lambda p: jnp.asarray(p)[idx], family.params)
     keys = jax.random.split(jax.random.PRNGKey(0), lanes)
-    t0 = time.perf_counter()
-    run = jax.jit(scan_program(env, steps)).lower(keys, tasks).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(run(keys, tasks))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(run(keys, tasks))
-        times.append(time.perf_counter() - t0)
-    rate = lanes * steps / statistics.median(times)
+    timed = time_call(jax.jit(scan_program(env, steps)), keys, tasks, repeats=repeats)
+    rate = lanes * steps / timed["seconds_per_call"]
     pixels = size * size if observation == "depth" else 0
     return {"links": links, "observation": observation, "image": f"{size}x{size}" if pixels else "-",
-            "lanes": lanes, "steps": steps, "frame_skip": env.frame_skip, "compile_s": compile_s,
-            "env_steps_per_s": rate, "rays_per_s": rate * pixels, "times_s": times}
+            "lanes": lanes, "steps": steps, "frame_skip": env.frame_skip, "compile_s": timed["compile_s"],
+            "env_steps_per_s": rate, "rays_per_s": rate * pixels, "times_s": timed["times_s"]}
 
 
 def write(rows: list, out: str, quiet: bool = False):

@@ -43,6 +43,7 @@ from gensp_jax.tasks import FAMILIES
 from gensp_jax.tasks.embodiment import task_slice
 from gensp_jax.train.rollout import lane_groups, lane_tasks
 from gensp_jax.train.ppo import PPOConfig, make_ppo
+from timing import time_call  # benchmarks/ is the script's directory
 
 RESULTS = os.path.join(os.path.dirname(__file__), "results")
 
@@ -80,18 +81,11 @@ def raw_throughput(name: str, lanes: int, steps: int, repeats: int, solver: str 
     idx = lane_tasks(jax.random.PRNGKey(0), family, lanes, "stratified", env)
     tasks = jax.tree.map(lambda p: jnp.asarray(p)[idx], family.params)
     keys = jax.random.split(jax.random.PRNGKey(0), lanes)
-    t0 = time.perf_counter()
-    f = jax.jit(run).lower(keys, tasks).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(f(keys, tasks))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(keys, tasks))
-        times.append(time.perf_counter() - t0)
-    t = statistics.median(times)
+    timed = time_call(jax.jit(run), keys, tasks, repeats=repeats)
+    t = timed["seconds_per_call"]
     frame_skip = getattr(getattr(groups[0].env, "inner", groups[0].env), "frame_skip", 1)
-    return {"family": name, "lanes": lanes, "steps": steps, "solver": solver_kwargs(name, solver), "compile_s": compile_s,
+    return {"family": name, "lanes": lanes, "steps": steps, "solver": solver_kwargs(name, solver),
+            "compile_s": timed["compile_s"],
             "env_steps_per_s": lanes * steps / t, "physics_steps_per_s": lanes * steps * frame_skip / t}
 
 

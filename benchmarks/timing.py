@@ -34,6 +34,21 @@ def time_chunk(jitted_chunk, state, family, repeats: int) -> dict:
     return {"compile_s": compile_s, "seconds_per_call": statistics.median(times), "times_s": times}
 
 
+def time_call(jitted, *args, repeats: int) -> dict:
+    """Compile `jitted(*args)` ahead of time, warm up once, time `repeats` calls on the same
+    arguments: -> {"compile_s", "seconds_per_call" (median), "times_s"}."""
+    t0 = time.perf_counter()
+    call = jitted.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(call(*args))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(call(*args))
+        times.append(time.perf_counter() - t0)
+    return {"compile_s": compile_s, "seconds_per_call": statistics.median(times), "times_s": times}
+
+
 # (header, row key, format) of the columns every benchmark prints.
 COLUMNS = [("size", "size", "{:>6}"), ("N", "n_tasks", "{:>4}"), ("eps/task", "episodes_per_task", "{:>8}"),
            ("compile s", "compile_s", "{:>9.2f}"), ("ms/update", "ms_per_update", "{:>10.2f}"),

@@ -25,6 +25,7 @@ from gensp_jax.population import make_population
 from gensp_jax.tasks.instructions import instruction_set
 
 from test_cnn import image_spec
+from test_export import random_state
 
 HWC = (6, 6, 1)
 CNN = {"encoder": "cnn", "cnn_channels": [2, 3], "cnn_kernels": [3, 3], "cnn_strides": [2, 2], "cnn_dense": [8],
@@ -52,22 +53,6 @@ def experiment(spec, policy: dict, trainer: dict) -> Experiment:
     gen, specialists = build_trainers(cfg, spec)
     return Experiment(cfg=cfg, spec=spec, train_family=spec.train, generalist=gen, specialists=specialists,
                       trainer=make_population(gen, specialists))
-
-
-def random_state(exp, seed: int):
-    """A population state of the experiment's shapes, floating leaves N(0, 0.5^2) (stds
-    positive), integer leaves zero (host RNG: a trace, no compile)."""
-    rng = np.random.default_rng(seed)
-    leaves, treedef = jax.tree_util.tree_flatten_with_path(exp.abstract_state())
-    out = []
-    for path, leaf in leaves:
-        if jnp.issubdtype(leaf.dtype, jnp.floating):
-            x = 0.5 * rng.standard_normal(leaf.shape)
-            name = jax.tree_util.keystr(path).lower()
-            out.append(jnp.asarray(np.abs(x) + 0.5 if "std" in name and "log" not in name else x, leaf.dtype))
-        else:
-            out.append(jnp.zeros(leaf.shape, leaf.dtype))
-    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def hybrid(spec, policy, trainer, seed=0) -> TaskPolicy:

@@ -36,6 +36,7 @@ from gensp_jax.errors import ConfigError
 from gensp_jax.tasks.base import descriptor_scaling
 from gensp_jax.tasks.instructions import detokenize, tokenize
 from gensp_jax.experiment.build import restore_run
+from gensp_jax.policies.networks import normalized_layout
 from gensp_jax.population import hybrid_trained
 from gensp_jax.train.base import policy_state
 
@@ -259,11 +260,9 @@ class TaskPolicy:
         else:
             loc, scale, raw, names = instruction_descriptor(family, instructions)
         n = family.n_tasks
-        obs_layout = exp.spec.obs_layout
         layout = Layout(family=exp.spec.name, n_tasks=n, obs_dim=env.obs_dim, act_dim=env.act_dim,
                         n_actions=env.n_actions, descriptor_names=names, horizon=env.horizon, discount=env.discount,
-                        obs_layout=None if obs_layout is None else tuple((str(k), tuple(int(d) for d in shape))
-                                                                         for k, shape in obs_layout),
+                        obs_layout=normalized_layout(exp.spec.obs_layout),
                         vocabulary=None if instructions is None else tuple(instructions.vocabulary),
                         instruction_length=0 if instructions is None else int(instructions.length),
                         per_task=per_task)

@@ -316,7 +316,7 @@ class PolicyConfig:
         its `obs_layout` (where a cnn's image lies) and its vocabulary's size (an instruction
         context's embedding). Raises `ConfigError` for a cnn without an image in the layout, an
         instruction context without instructions, or a layout that is not the observation's."""
-        layout = _normalized_layout(spec.obs_layout)
+        layout = normalized_layout(spec.obs_layout)
         if self.encoder == CNN:
             _check_image(spec.name, layout, spec.env.obs_dim)
         instructions = getattr(spec, "instructions", None)
@@ -346,7 +346,7 @@ class PolicyConfig:
         )
 
 
-def _normalized_layout(obs_layout) -> tuple | None:
+def normalized_layout(obs_layout) -> tuple | None:
     """`((name, shape), ...)` as hashable tuples of a str and ints (None stays None)."""
     if obs_layout is None:
         return None
